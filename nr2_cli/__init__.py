@@ -1,0 +1,1 @@
+"""The ``nr2`` command line: engine commands, the service, and the HTTP client."""
