@@ -1,0 +1,300 @@
+"""Test-time depth estimation with NR2-Net, streaming over depth planes.
+
+The probability volume is never stored: :class:`OnlineWTA` keeps, per pixel, the running maximum
+logit, its plane index, a running log-sum-exp and the logits of the planes next to the current
+winner (for a probability-weighted sub-plane refinement). Peak memory therefore does not grow with
+the number of planes D. Image features are computed once per view and reused for every reference view.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from mvs.check import check_shape
+from mvs.errors import ConfigError
+from mvs.geometry import inverse_depth_hypotheses, relative_projection
+from mvs.io.cams import Camera
+from mvs.model.config import SWEEPS
+from mvs.model.features import standardize_images
+from mvs.model.nr2net import NR2Net
+
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+
+
+class OnlineWTA:
+    """Winner-take-all over a stream of per-plane logits, in constant memory.
+
+    Feed planes in order with :meth:`update`; :meth:`result` gives the winning plane, the max
+    probability ``exp(max - logsumexp)``, the log-sum-exp and a refined fractional plane index: the
+    probability-weighted mean index over the winner and its ``radius`` neighbours on each side.
+    """
+
+    def __init__(self, radius: int = 1) -> None:
+        if radius < 0:
+            raise ConfigError(f"refinement radius must be >= 0, got {radius}")
+        self.radius = radius
+        self.count = 0
+        self.max: torch.Tensor | None = None
+        self.index: torch.Tensor | None = None
+        self.lse: torch.Tensor | None = None
+        self.window: torch.Tensor | None = None  # (B, 2r+1, H, W) logits around the winner
+        self.history: list[torch.Tensor] = []  # the last r logits
+
+    def update(self, logit: torch.Tensor) -> None:
+        """Consume the next plane's logits, (B, H, W)."""
+        check_shape(logit, "B H W", "logit")
+        logit = logit.float()
+        k = self.count
+        r = self.radius
+        if self.max is None:
+            self.max = logit.clone()
+            self.index = torch.zeros_like(logit, dtype=torch.long)
+            self.lse = logit.clone()
+            self.window = torch.full((*logit.shape[:1], 2 * r + 1, *logit.shape[1:]), -torch.inf)
+            self.window = self.window.to(logit.device)
+            self.window[:, r] = logit
+        else:
+            better = logit > self.max
+            self.lse = torch.logaddexp(self.lse, logit)
+            self.max = torch.where(better, logit, self.max)
+            self.index = torch.where(better, torch.full_like(self.index, k), self.index)
+            if r:
+                fresh = torch.full_like(self.window, -torch.inf)
+                fresh[:, r] = logit
+                for j in range(1, min(r, len(self.history)) + 1):
+                    fresh[:, r - j] = self.history[-j]
+                # Right neighbours of a winner that stays: plane k is neighbour j = k - index.
+                offset = k - self.index
+                for j in range(1, r + 1):
+                    hit = (offset == j) & ~better
+                    self.window[:, r + j] = torch.where(hit, logit, self.window[:, r + j])
+                self.window = torch.where(better.unsqueeze(1), fresh, self.window)
+        if r:
+            self.history.append(logit)
+            if len(self.history) > r:
+                self.history.pop(0)
+        self.count += 1
+
+    def result(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(index (B,H,W) long, max probability (B,H,W), log-sum-exp (B,H,W), refined index (B,H,W) float)."""
+        if self.max is None:
+            raise ValueError("OnlineWTA.result() before any update()")
+        conf = torch.exp(self.max - self.lse)
+        r = self.radius
+        if r == 0:
+            return self.index, conf, self.lse, self.index.float()
+        prob = torch.exp(self.window - self.lse.unsqueeze(1))  # exp(-inf) = 0 for absent neighbours
+        offsets = torch.arange(-r, r + 1, device=prob.device, dtype=prob.dtype).view(1, -1, 1, 1)
+        frac = (prob * offsets).sum(1) / prob.sum(1).clamp(min=1e-12)
+        return self.index, conf, self.lse, self.index.float() + frac
+
+
+def sweep_hypotheses(depth_min: torch.Tensor, depth_max: torch.Tensor, num_depth: int, sweep: str) -> torch.Tensor:
+    """Plane depths in sweep order: uniform in inverse depth, near to far ("forward") or reversed.
+
+    Args:
+        depth_min: (B,); depth_max: (B,).
+
+    Returns:
+        (B, D) depths.
+    """
+    if sweep not in SWEEPS:
+        raise ConfigError(f"sweep must be one of {SWEEPS}, got {sweep!r}")
+    depths = inverse_depth_hypotheses(depth_min, depth_max, num_depth)
+    return depths if sweep == "forward" else depths.flip(1)
+
+
+def index_to_depth(index: torch.Tensor, depths: torch.Tensor) -> torch.Tensor:
+    """Fractional plane index -> metric depth, interpolating linearly in inverse depth.
+
+    Args:
+        index: (B, H, W) fractional index into the planes (sweep order).
+        depths: (B, D) plane depths in sweep order, uniform in inverse depth.
+
+    Returns:
+        (B, H, W) depth.
+    """
+    D = depths.shape[1]
+    inv_first = (1.0 / depths[:, 0].double()).view(-1, 1, 1)
+    inv_last = (1.0 / depths[:, -1].double()).view(-1, 1, 1)
+    inv = inv_first + index.double().clamp(0, D - 1) * (inv_last - inv_first) / (D - 1)
+    return (1.0 / inv).to(torch.float32)
+
+
+def resolve_device(device: str) -> torch.device:
+    """"auto" -> cuda when available, else cpu."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except RuntimeError as exc:
+        raise ConfigError(f"unknown device {device!r}") from exc
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device {device!r} requested but CUDA is not available")
+    return dev
+
+
+def cpu_has_bf16() -> bool:
+    """True when this CPU runs bf16 natively (AVX512-BF16 or AMX), where bf16 autocast pays off."""
+    try:
+        flags = open("/proc/cpuinfo").read()
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """"auto" -> bf16 on CPUs with native bf16 and on CUDA with bf16 support, else fp16 on CUDA, else fp32."""
+    if precision not in PRECISIONS:
+        raise ConfigError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision != "auto":
+        if precision == "fp16" and device.type == "cpu":
+            raise ConfigError("precision fp16 is for CUDA; use bf16 on the CPU")
+        return precision
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
+    return "bf16" if cpu_has_bf16() else "fp32"
+
+
+def autocast(device: torch.device, precision: str) -> contextlib.AbstractContextManager:
+    """The autocast context for a resolved precision ("fp32" disables it)."""
+    if precision == "fp32":
+        return contextlib.nullcontext()
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float16
+    return torch.autocast(device_type=device.type, dtype=dtype)
+
+
+@dataclass(frozen=True)
+class InferenceOptions:
+    """Test-time settings.
+
+    Attributes:
+        num_depth: D, depth planes (paper: 512 at test time).
+        num_src: source views per reference (best first from pair.txt).
+        precision: "auto", "fp32", "bf16" (CPU or CUDA) or "fp16" (CUDA).
+        device: "auto", "cpu", "cuda", "cuda:1", ...
+        sweep: "forward" (near to far; the paper at test time) or "backward".
+        refine_radius: neighbours on each side for the sub-plane refinement (0 disables it).
+    """
+
+    num_depth: int = 256
+    num_src: int = 4
+    precision: str = "auto"
+    device: str = "auto"
+    sweep: str = "forward"
+    refine_radius: int = 1
+
+    def __post_init__(self) -> None:
+        if self.num_depth < 2:
+            raise ConfigError(f"num_depth must be >= 2, got {self.num_depth}")
+        if self.num_src < 1:
+            raise ConfigError(f"num_src must be >= 1, got {self.num_src}")
+        if self.sweep not in SWEEPS:
+            raise ConfigError(f"sweep must be one of {SWEEPS}, got {self.sweep!r}")
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+
+
+@dataclass
+class DepthResult:
+    """One view's output.
+
+    Attributes:
+        depth: (H, W) float32 metric depth. confidence: (H, W) float32 max probability.
+        seconds: wall time of the view (excluding the shared feature extraction of other views).
+    """
+
+    depth: np.ndarray
+    confidence: np.ndarray
+    seconds: float
+
+
+class DepthEstimator:
+    """Depth and confidence per reference view with a loaded network.
+
+    Features of each view are computed once (on first use) and cached for every later reference view.
+    """
+
+    def __init__(self, model: NR2Net, options: InferenceOptions | None = None) -> None:
+        self.options = options or InferenceOptions()
+        self.device = resolve_device(self.options.device)
+        self.precision = resolve_precision(self.options.precision, self.device)
+        self.model = model.to(self.device).eval()
+        self._images: dict[int, np.ndarray] = {}
+        self._cameras: dict[int, Camera] = {}
+        self._features: dict[int, torch.Tensor] = {}
+
+    def add_view(self, view_id: int, image: np.ndarray, camera: Camera) -> None:
+        """Register a processed view: image (H, W, 3) uint8 with H, W divisible by 4, and its camera."""
+        check_shape(image, "H W 3", f"image of view {view_id}")
+        self._images[view_id] = image
+        self._cameras[view_id] = camera
+        self._features.pop(view_id, None)
+
+    def camera(self, view_id: int) -> Camera:
+        """The camera of a registered view (at the processed resolution)."""
+        return self._cameras[view_id]
+
+    def features(self, view_id: int) -> torch.Tensor:
+        """(1, C, H, W) cached features of a registered view."""
+        if view_id not in self._features:
+            img = torch.from_numpy(np.ascontiguousarray(self._images[view_id]).copy()).permute(2, 0, 1).unsqueeze(0).to(self.device)
+            with torch.inference_mode(), autocast(self.device, self.precision):
+                feat = self.model.extract_features(standardize_images(img))
+            self._features[view_id] = feat
+        return self._features[view_id]
+
+    def release(self, view_ids: Sequence[int]) -> None:
+        """Drop cached features of views no longer needed."""
+        for v in view_ids:
+            self._features.pop(v, None)
+
+    def stream(self, ref_id: int, src_ids: Sequence[int]) -> Iterator[tuple[int, torch.Tensor]]:
+        """The raw per-plane logits (k, (1, H, W)) of a reference view, for tests and analysis."""
+        ref = self._cameras[ref_id]
+        transforms = [
+            torch.from_numpy(relative_projection(self._cameras[s], ref)).float().unsqueeze(0).to(self.device)
+            for s in src_ids
+        ]
+        depths = self.hypotheses(ref_id)
+        with torch.inference_mode(), autocast(self.device, self.precision):
+            ref_feat = self.features(ref_id)
+            srcs = [self.features(s) for s in src_ids]
+            yield from self.model.sweep(ref_feat, srcs, transforms, depths)
+
+    def hypotheses(self, ref_id: int) -> torch.Tensor:
+        """(1, D) plane depths of a reference view in sweep order."""
+        cam = self._cameras[ref_id]
+        dmin = torch.tensor([cam.depth_min], dtype=torch.float32, device=self.device)
+        dmax = torch.tensor([cam.depth_max], dtype=torch.float32, device=self.device)
+        return sweep_hypotheses(dmin, dmax, self.options.num_depth, self.options.sweep)
+
+    def estimate(self, ref_id: int, src_ids: Sequence[int]) -> DepthResult:
+        """Depth and confidence of one reference view from the given source views."""
+        if not src_ids:
+            raise ConfigError(f"view {ref_id}: at least one source view is needed")
+        start = time.perf_counter()
+        src_ids = list(src_ids)[: self.options.num_src]
+        wta = OnlineWTA(self.options.refine_radius)
+        for _, logit in self.stream(ref_id, src_ids):
+            wta.update(logit)
+        _, conf, _, refined = wta.result()
+        depth = index_to_depth(refined, self.hypotheses(ref_id))
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        return DepthResult(
+            depth=depth[0].cpu().numpy().astype(np.float32),
+            confidence=conf[0].float().cpu().numpy().astype(np.float32),
+            seconds=time.perf_counter() - start,
+        )
+
+
+def select_sources(sources: Sequence[tuple[int, float]], available: Mapping[int, object], num_src: int) -> list[int]:
+    """The best ``num_src`` source ids of a pair list that are available."""
+    return [s for s, _ in sources if s in available][:num_src]

@@ -1,0 +1,132 @@
+"""NR2-Net: features, view-weighted cost maps and the non-local recurrent regularisation.
+
+The depth sweep reads like the paper: planes are processed in blocks of ``s``; within a block the cost
+maps are built for all planes at once (warping, view weights, the first cell's input gates), then the
+recurrent U-Net regularises them one plane after the other; at the end of each block the depth
+attention module distils every other plane of it into the block state B(t), which conditions the
+non-local cell during the next block. The logits of each plane are yielded as soon as they exist, so a
+caller can reduce them online (inference) or stack them (training).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from mvs.check import check_shape, check_shapes
+from mvs.geometry import warp_to_reference
+from mvs.model.attention import DepthAttention
+from mvs.model.config import NR2Config
+from mvs.model.cost import ViewWeightNet, cost_maps
+from mvs.model.features import FeatureNet
+from mvs.model.regularizer import CELL_SCALES, RecurrentUNet
+
+
+class NR2Net(nn.Module):
+    """The network. Build it with :func:`build_model`."""
+
+    def __init__(self, cfg: NR2Config) -> None:
+        super().__init__()
+        self.cfg = cfg
+        per_group = cfg.gn_channels_per_group
+        self.features = FeatureNet(cfg.feature_channels, per_group)
+        self.view_weight = ViewWeightNet(cfg.feature_channels)
+        self.regularizer = RecurrentUNet(cfg)
+        self.attention: DepthAttention | None = None
+        if cfg.non_local:
+            self.attention = DepthAttention(
+                raw_channels=cfg.feature_channels,
+                reg_channels=cfg.lstm_hidden[4],
+                block_size=cfg.block_size,
+                state_channels=cfg.block_state_channels,
+                per_group=per_group,
+                scale=CELL_SCALES[cfg.non_local_cell],
+            )
+
+    def extract_features(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) standardised images -> (B, C, H, W) features."""
+        return self.features(images)
+
+    def sweep(
+        self,
+        ref_feat: torch.Tensor,
+        src_feats: Sequence[torch.Tensor],
+        src_P_ref: Sequence[torch.Tensor],
+        depths: torch.Tensor,
+    ) -> Iterator[tuple[int, torch.Tensor]]:
+        """Regularise the cost maps of all planes in sweep order, yielding each plane's logits.
+
+        Args:
+            ref_feat: (B, C, H, W) reference features; H and W divisible by 4.
+            src_feats: N-1 source feature maps, each (B, C, Hs, Ws).
+            src_P_ref: N-1 transforms (B, 4, 4), reference pixel-depth -> source pixel-depth coordinates.
+            depths: (B, D) metric depth of each plane, in sweep order.
+
+        Yields:
+            (k, logit) with k the plane's position in ``depths`` and logit (B, H, W).
+        """
+        sizes = check_shapes([(ref_feat, "B C H W", "ref_feat"), (depths, "B D", "depths")])
+        B, C, H, W, D = (sizes[k] for k in "BCHWD")
+        if H % 4 or W % 4:
+            raise ValueError(f"reference size {W}x{H} must be divisible by 4 for the U-Net")
+        if len(src_feats) == 0 or len(src_feats) != len(src_P_ref):
+            raise ValueError(f"need >= 1 source view and one transform each, got {len(src_feats)}/{len(src_P_ref)}")
+        s = self.cfg.block_size
+        cell0 = self.regularizer.first
+        states: list = [None] * 5
+        block_state: torch.Tensor | None = None
+        device_type = ref_feat.device.type
+        for start in range(0, D, s):
+            block = depths[:, start : start + s]
+            P = block.shape[1]
+            with torch.autocast(device_type=device_type, enabled=False):
+                warped = [
+                    warp_to_reference(f.float(), T.float(), block.float(), (H, W))
+                    for f, T in zip(src_feats, src_P_ref, strict=True)
+                ]
+            x = -cost_maps(ref_feat.float(), warped, self.view_weight)  # (B, C, P, H, W)
+            del warped
+            x0 = cell0.input_gates(x.permute(0, 2, 1, 3, 4).reshape(B * P, C, H, W))
+            x0 = x0.reshape(B, P, -1, H, W)
+            regs = []
+            for p in range(P):
+                logit, states, h_last = self.regularizer.step(x0[:, p], states, block_state)
+                if p % 2 == 0:
+                    regs.append(h_last)
+                yield start + p, logit[:, 0]
+            if self.attention is not None:
+                raw = x[:, :, 0::2]
+                reg = torch.stack(regs, dim=2).to(raw.dtype)
+                missing = self.attention.samples - raw.shape[2]
+                if missing > 0:  # the last, partial block: zero planes stand for the absent ones
+                    raw = F.pad(raw, (0, 0, 0, 0, 0, missing))
+                    reg = F.pad(reg, (0, 0, 0, 0, 0, missing))
+                block_state = self.attention(raw, reg, block_state)
+
+    def forward(self, images: torch.Tensor, src_P_ref: torch.Tensor, depths: torch.Tensor) -> torch.Tensor:
+        """Full logit volume for training (use :mod:`mvs.inference` at test time: it never stores it).
+
+        Args:
+            images: (B, V, 3, H, W) standardised images, view 0 the reference.
+            src_P_ref: (B, V-1, 4, 4) reference -> source transforms.
+            depths: (B, D) plane depths in sweep order.
+
+        Returns:
+            (B, D, H, W) logits in sweep order.
+        """
+        sizes = check_shape(images, "B V 3 H W", "images")
+        check_shape(src_P_ref, "B Vs 4 4", "src_P_ref", {"B": sizes["B"]})
+        B, V, H, W = sizes["B"], sizes["V"], sizes["H"], sizes["W"]
+        feats = self.extract_features(images.reshape(B * V, 3, H, W)).reshape(B, V, -1, H, W)
+        srcs = [feats[:, i] for i in range(1, V)]
+        transforms = [src_P_ref[:, i - 1] for i in range(1, V)]
+        logits = [logit for _, logit in self.sweep(feats[:, 0], srcs, transforms, depths)]
+        return torch.stack(logits, dim=1)
+
+
+def build_model(cfg: NR2Config) -> NR2Net:
+    """The network for a config, with freshly initialised weights."""
+    return NR2Net(cfg)

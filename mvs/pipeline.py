@@ -1,0 +1,274 @@
+"""The scene-level pipeline: per-view NR2-Net depth, then dynamic fusion and metrics.
+
+Output layout of ``out_dir``::
+
+    depths/{id:08d}.pfm        metric depth at the processed resolution
+    confidence/{id:08d}.pfm    max probability
+    cams/{id:08d}_cam.txt      the cameras used (K at the processed resolution)
+    previews/{id:08d}_depth.png, previews/{id:08d}_confidence.png
+    points.ply                 fused coloured point cloud
+    metrics.json               timings, per-view statistics and, with ground truth, quality figures
+
+Every file is written atomically, so a view whose depth and confidence files exist is complete; with
+``skip_existing`` a re-run (after a crash, or a worker that died) does not recompute it.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mvs.errors import ConfigError, MVSError
+from mvs.inference import DepthEstimator, InferenceOptions
+from mvs.io.cams import write_cam
+from mvs.io.pfm import write_pfm
+from mvs.model.checkpoint import load_model
+from mvs.model.nr2net import NR2Net
+from mvs.scene import Scene, load_scene, prepare_view
+
+FUSION_MODES = ("nr2", "d2hc", "fixed")
+STAGES = ("loading", "depth", "fusion", "metrics", "done")
+
+
+class Canceled(MVSError):
+    """The caller asked to stop (checked between views)."""
+
+
+@dataclass(frozen=True)
+class ReconstructParams:
+    """Parameters of one reconstruction (frozen: a job's parameters never change once it is created).
+
+    Attributes:
+        num_depth: depth planes D.
+        max_dim: longest image side after downscaling (the resolution policy of :func:`mvs.scene.processed_size`).
+        views: reference views to compute (None = all); their source views are taken among them.
+        num_src: source views per reference.
+        fusion: "nr2" (dynamic thresholds), "d2hc" (dynamic consistency, fixed probability) or "fixed".
+        precision: "auto", "fp32", "bf16", "fp16".
+        device: "auto", "cpu", "cuda", ...
+        refine_radius: neighbours used by the sub-plane refinement (0 disables it).
+    """
+
+    num_depth: int = 256
+    max_dim: int = 640
+    views: tuple[int, ...] | None = None
+    num_src: int = 4
+    fusion: str = "nr2"
+    precision: str = "auto"
+    device: str = "auto"
+    refine_radius: int = 1
+
+    def __post_init__(self) -> None:
+        if self.fusion not in FUSION_MODES:
+            raise ConfigError(f"fusion must be one of {FUSION_MODES}, got {self.fusion!r}")
+        if self.max_dim < 16:
+            raise ConfigError(f"max_dim must be >= 16, got {self.max_dim}")
+        if self.views is not None:
+            object.__setattr__(self, "views", tuple(int(v) for v in self.views))
+        InferenceOptions(**self.inference_kwargs())  # validates the rest
+
+    def inference_kwargs(self) -> dict:
+        """Keyword arguments of :class:`mvs.inference.InferenceOptions`."""
+        return {
+            "num_depth": self.num_depth,
+            "num_src": self.num_src,
+            "precision": self.precision,
+            "device": self.device,
+            "refine_radius": self.refine_radius,
+        }
+
+
+@dataclass(frozen=True)
+class ProgressEvent:
+    """What the pipeline reports as it goes.
+
+    Attributes:
+        stage: one of STAGES. views_done / views_total: depth maps finished so far / to do.
+        view_id: the view just finished (stage "depth"). view_seconds: its wall time (None if skipped).
+        message: a human-readable line.
+    """
+
+    stage: str
+    views_done: int
+    views_total: int
+    view_id: int | None = None
+    view_seconds: float | None = None
+    message: str = ""
+
+
+@dataclass
+class DepthReport:
+    """Result of the depth stage: seconds per computed view, and the views skipped as already done."""
+
+    view_seconds: dict[int, float] = field(default_factory=dict)
+    skipped: list[int] = field(default_factory=list)
+    precision: str = "fp32"
+    device: str = "cpu"
+
+    @property
+    def seconds(self) -> float:
+        return float(sum(self.view_seconds.values()))
+
+
+def view_paths(out_dir: Path, view_id: int) -> dict[str, Path]:
+    """The files of one view in the output layout."""
+    name = f"{view_id:08d}"
+    return {
+        "depth": out_dir / "depths" / f"{name}.pfm",
+        "confidence": out_dir / "confidence" / f"{name}.pfm",
+        "cam": out_dir / "cams" / f"{name}_cam.txt",
+    }
+
+
+def view_done(out_dir: Path, view_id: int) -> bool:
+    """True when the view's depth, confidence and camera files all exist (they are written atomically)."""
+    return all(p.is_file() for p in view_paths(out_dir, view_id).values())
+
+
+def estimate_depths(
+    scene: Scene,
+    out_dir: str | os.PathLike,
+    params: ReconstructParams,
+    model: NR2Net,
+    *,
+    progress: Callable[[ProgressEvent], None] | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+    skip_existing: bool = True,
+    on_view_written: Callable[[int, dict[str, Path]], None] | None = None,
+) -> DepthReport:
+    """Depth and confidence for every view of a loaded scene, written to ``out_dir`` view by view.
+
+    Args:
+        scene: a validated scene (its views are the references; sources are taken among them).
+        out_dir: output folder (created).
+        params: reconstruction parameters.
+        model: a loaded network.
+        progress: receives a :class:`ProgressEvent` after each view.
+        should_cancel: polled before each view; True raises :class:`Canceled`.
+        skip_existing: do not recompute views whose files already exist.
+        on_view_written: called with (view id, its files) after a view's files are written.
+    """
+    out = Path(out_dir)
+    for sub in ("depths", "confidence", "cams"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    estimator = DepthEstimator(model, InferenceOptions(**params.inference_kwargs()))
+    report = DepthReport(precision=estimator.precision, device=str(estimator.device))
+    todo = [v for v in scene.view_ids if not (skip_existing and view_done(out, v))]
+    report.skipped = [v for v in scene.view_ids if v not in todo]
+    total = len(scene.view_ids)
+    done = len(report.skipped)
+    if progress:
+        progress(ProgressEvent("depth", done, total, message=f"{len(todo)} view(s) to compute, {done} already done"))
+    needed = set(todo)
+    for v in todo:
+        needed.update(scene.view(v).source_ids[: params.num_src])
+    for v in sorted(needed):
+        image, camera = prepare_view(scene, v, params.max_dim)
+        estimator.add_view(v, image, camera)
+    cameras = {v: estimator.camera(v) for v in needed}
+    remaining_uses = {v: 0 for v in needed}
+    for v in todo:
+        for s in [v, *scene.view(v).source_ids[: params.num_src]]:
+            remaining_uses[s] += 1
+    for v in todo:
+        if should_cancel is not None and should_cancel():
+            raise Canceled(f"canceled before view {v} ({done} of {total} views done)")
+        sources = scene.view(v).source_ids[: params.num_src]
+        result = estimator.estimate(v, sources)
+        paths = view_paths(out, v)
+        write_pfm(paths["depth"], result.depth)
+        write_pfm(paths["confidence"], result.confidence)
+        write_cam(paths["cam"], cameras[v], num_depth=params.num_depth)
+        report.view_seconds[v] = result.seconds
+        done += 1
+        for s in [v, *sources]:  # free features no later view needs
+            remaining_uses[s] -= 1
+            if remaining_uses[s] == 0:
+                estimator.release([s])
+        if on_view_written is not None:
+            on_view_written(v, paths)
+        if progress:
+            progress(ProgressEvent("depth", done, total, view_id=v, view_seconds=result.seconds,
+                                   message=f"view {v}: {result.seconds:.2f} s"))
+    return report
+
+
+def load_engine_model(checkpoint: str | os.PathLike | None = None) -> NR2Net:
+    """The network of a checkpoint (None: the shipped one), on the CPU in eval mode."""
+    model, _ = load_model(checkpoint)
+    return model
+
+
+def reconstruct_depths(
+    scene_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    params: ReconstructParams,
+    *,
+    checkpoint: str | os.PathLike | None = None,
+    model: NR2Net | None = None,
+    progress: Callable[[ProgressEvent], None] | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+    skip_existing: bool = True,
+) -> tuple[Scene, DepthReport]:
+    """Load and validate a scene (before any computation), then run the depth stage."""
+    if progress:
+        progress(ProgressEvent("loading", 0, 0, message=f"loading {scene_dir}"))
+    scene = load_scene(scene_dir, views=params.views)
+    if model is None:
+        model = load_engine_model(checkpoint)
+    report = estimate_depths(
+        scene, out_dir, params, model, progress=progress, should_cancel=should_cancel, skip_existing=skip_existing
+    )
+    return scene, report
+
+
+@dataclass
+class ReconstructResult:
+    """What :func:`reconstruct` did: the depth stage and the output folder."""
+
+    out_dir: Path
+    depth: DepthReport
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {
+            "out_dir": str(self.out_dir),
+            "views_computed": sorted(self.depth.view_seconds),
+            "views_skipped": self.depth.skipped,
+            "seconds_per_view": {str(k): round(v, 4) for k, v in sorted(self.depth.view_seconds.items())},
+            "depth_seconds": round(self.depth.seconds, 4),
+            "precision": self.depth.precision,
+            "device": self.depth.device,
+            **self.extra,
+        }
+
+    def summary_lines(self) -> list[str]:
+        """Human-readable lines about the outputs."""
+        return [f"depth maps: {self.out_dir / 'depths'}"]
+
+
+def reconstruct(
+    scene_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    params: ReconstructParams,
+    *,
+    checkpoint: str | os.PathLike | None = None,
+    model: NR2Net | None = None,
+    progress: Callable[[ProgressEvent], None] | None = None,
+    should_cancel: Callable[[], bool] | None = None,
+    skip_existing: bool = True,
+) -> ReconstructResult:
+    """Depth for every view of a scene, then fusion and metrics; see the module docstring for the layout."""
+    _, report = reconstruct_depths(
+        scene_dir,
+        out_dir,
+        params,
+        checkpoint=checkpoint,
+        model=model,
+        progress=progress,
+        should_cancel=should_cancel,
+        skip_existing=skip_existing,
+    )
+    return ReconstructResult(out_dir=Path(out_dir), depth=report)

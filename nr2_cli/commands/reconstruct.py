@@ -1,0 +1,84 @@
+"""``nr2 reconstruct``: depth maps (and, when fusion is available, the point cloud) of a scene."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from mvs.pipeline import ProgressEvent, ReconstructParams, reconstruct
+from nr2_cli.output import emit_json, info, result, stderr
+
+
+def _parse_views(text: str | None) -> tuple[int, ...] | None:
+    if text is None:
+        return None
+    try:
+        return tuple(int(t) for t in text.replace(" ", "").split(",") if t)
+    except ValueError:
+        raise typer.BadParameter(f"--views must be comma-separated integers, got {text!r}") from None
+
+
+def reconstruct_cmd(
+    scene: Path = typer.Argument(..., help="Scene folder in the MVSNet layout (images/, cams/, pair.txt)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder."),
+    checkpoint: Path | None = typer.Option(None, help="NR2-Net checkpoint (default: the shipped model)."),
+    num_depth: int = typer.Option(256, help="Depth planes D."),
+    max_dim: int = typer.Option(640, help="Longest image side after downscaling."),
+    views: str | None = typer.Option(None, help="Reference views to compute, e.g. 0,3,5 (default: all)."),
+    num_src: int = typer.Option(4, help="Source views per reference."),
+    fusion: str = typer.Option("nr2", help="Fusion mode: nr2, d2hc or fixed."),
+    precision: str = typer.Option("auto", help="auto, fp32, bf16 (CPU/CUDA) or fp16 (CUDA)."),
+    device: str = typer.Option("auto", help="auto, cpu, cuda, cuda:N."),
+    no_skip: bool = typer.Option(False, "--no-skip", help="Recompute views whose outputs already exist."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+) -> None:
+    """Estimate a depth and a confidence map per view with NR2-Net, then fuse them into a point cloud."""
+    params = ReconstructParams(
+        num_depth=num_depth,
+        max_dim=max_dim,
+        views=_parse_views(views),
+        num_src=num_src,
+        fusion=fusion,
+        precision=precision,
+        device=device,
+    )
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[last]}"),
+        TimeElapsedColumn(),
+        console=stderr,
+        transient=False,
+    ) as bar:
+        task = bar.add_task("depth", total=None, last="")
+
+        def on_progress(event: ProgressEvent) -> None:
+            if event.stage == "depth":
+                last = f"view {event.view_id}: {event.view_seconds:.2f} s/view" if event.view_seconds else ""
+                bar.update(task, total=event.views_total, completed=event.views_done, last=last)
+            elif event.stage in ("fusion", "metrics"):
+                bar.update(task, description=event.stage, last=event.message)
+
+        summary = reconstruct(
+            scene, out, params, checkpoint=checkpoint, progress=on_progress, skip_existing=not no_skip
+        )
+    if as_json:
+        emit_json(summary.to_dict())
+        return
+    for view_id, seconds in sorted(summary.depth.view_seconds.items()):
+        result(f"view {view_id:4d}  {seconds:7.2f} s")
+    n = len(summary.depth.view_seconds)
+    if n:
+        result(f"{summary.depth.seconds / n:.2f} s per view over {n} view(s) "
+               f"({summary.depth.device}, {summary.depth.precision})")
+    if summary.depth.skipped:
+        info(f"skipped {len(summary.depth.skipped)} view(s) already done: {summary.depth.skipped}")
+    for line in summary.summary_lines():
+        result(line)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("reconstruct")(reconstruct_cmd)
