@@ -26,6 +26,7 @@ from mvs.io.cams import write_cam
 from mvs.io.pfm import write_pfm
 from mvs.model.checkpoint import load_model
 from mvs.model.nr2net import NR2Net
+from mvs.previews import write_view_previews
 from mvs.scene import Scene, load_scene, prepare_view
 
 FUSION_MODES = ("nr2", "d2hc", "fixed")
@@ -181,6 +182,8 @@ def estimate_depths(
         write_pfm(paths["depth"], result.depth)
         write_pfm(paths["confidence"], result.confidence)
         write_cam(paths["cam"], cameras[v], num_depth=params.num_depth)
+        cam = cameras[v]
+        write_view_previews(out, v, result.depth, result.confidence, (cam.depth_min, cam.depth_max))
         report.view_seconds[v] = result.seconds
         done += 1
         for s in [v, *sources]:  # free features no later view needs

@@ -13,6 +13,8 @@ from nr2_cli.output import info
 # Command modules, each defining register(app: typer.Typer). Add new families here.
 COMMAND_MODULES = [
     "nr2_cli.commands.reconstruct",
+    "nr2_cli.commands.train",
+    "nr2_cli.commands.importers",
 ]
 
 app = typer.Typer(

@@ -1,0 +1,1 @@
+"""Training NR2-Net on generated scenes with exact ground truth."""

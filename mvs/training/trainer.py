@@ -1,0 +1,241 @@
+"""The training loop: resumable (model, optimiser, schedule, step, config, RNG), logged, validated.
+
+A run folder holds::
+
+    state.pt        everything needed to resume (written atomically every ``checkpoint_every`` steps)
+    model.pt        the latest weights + config as an inference checkpoint
+    log.jsonl       one line per logged step and per validation
+    val/step_{k:06d}.png  held-out validation figure (image | ground truth | prediction | error)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from mvs.errors import ConfigError
+from mvs.inference import autocast, index_to_depth, resolve_device, resolve_precision, sweep_hypotheses
+from mvs.model.checkpoint import save_checkpoint
+from mvs.model.features import standardize_images
+from mvs.model.loss import depth_cross_entropy, depth_to_bin
+from mvs.model.nr2net import NR2Net, build_model
+from mvs.training.config import TrainConfig
+from mvs.training.data import Batch, SceneCache, make_batch
+
+STATE_VERSION = 1
+RESUMABLE_CHANGES = ("steps", "val_every", "checkpoint_every", "log_every", "threads", "device", "val_scenes")
+"""Fields that may differ between the stored config and the one a run is resumed with."""
+
+
+@dataclass
+class StepStats:
+    step: int
+    loss: float
+    bin_accuracy: float
+    lr: float
+    seconds: float
+
+
+def batch_depths(batch: Batch, num_depth: int, device: torch.device) -> torch.Tensor:
+    """(B, D) plane depths in each sample's sweep order (forward or backward)."""
+    dmin = batch.depth_range[:, 0].to(device)
+    dmax = batch.depth_range[:, 1].to(device)
+    forward = sweep_hypotheses(dmin, dmax, num_depth, "forward")
+    return torch.where(batch.backward.to(device).unsqueeze(1), forward.flip(1), forward)
+
+
+def depth_figures(pred: torch.Tensor, gt: torch.Tensor) -> dict[str, float]:
+    """Relative depth error figures over pixels with ground truth.
+
+    Args:
+        pred: (B, H, W) predicted depth. gt: (B, H, W) ground truth (<= 0 = unknown).
+
+    Returns:
+        ``abs_rel`` (mean |pred - gt| / gt) and ``within_1``, ``within_2``, ``within_5`` (shares below 1/2/5 %).
+    """
+    valid = gt > 0
+    if not bool(valid.any()):
+        return {"abs_rel": float("nan"), "within_1": float("nan"), "within_2": float("nan"), "within_5": float("nan")}
+    rel = ((pred - gt).abs() / gt.clamp(min=1e-12))[valid]
+    return {
+        "abs_rel": float(rel.mean()),
+        "within_1": float((rel < 0.01).float().mean()),
+        "within_2": float((rel < 0.02).float().mean()),
+        "within_5": float((rel < 0.05).float().mean()),
+    }
+
+
+class Trainer:
+    """Owns the model, optimiser and RNG of one run folder."""
+
+    def __init__(self, cfg: TrainConfig, run_dir: str | os.PathLike, cache_dir: str | os.PathLike | None = None,
+                 log: Callable[[str], None] | None = None) -> None:
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.log = log or (lambda _msg: None)
+        if cfg.threads > 0:
+            torch.set_num_threads(cfg.threads)
+        self.device = resolve_device(cfg.device)
+        self.precision = resolve_precision(cfg.precision, self.device)
+        torch.manual_seed(cfg.seed)
+        self.model: NR2Net = build_model(cfg.model).to(self.device)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        self.schedule = torch.optim.lr_scheduler.StepLR(self.optimizer, cfg.lr_decay_every, cfg.lr_gamma)
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.device.type == "cuda" and self.precision == "fp16")
+        self.rng = np.random.default_rng(cfg.seed)
+        self.step = 0
+        self.wall_seconds = 0.0
+        self.recent: list[StepStats] = []  # the steps since the last log line
+        self.cache = SceneCache(cfg, cache_dir)
+        self.val_cache = SceneCache(cfg, cache_dir)
+
+    # -- state -------------------------------------------------------------------------------------
+    @property
+    def state_path(self) -> Path:
+        return self.run_dir / "state.pt"
+
+    def save_state(self) -> None:
+        payload = {
+            "state_version": STATE_VERSION,
+            "config": self.cfg.to_dict(),
+            "step": self.step,
+            "wall_seconds": self.wall_seconds,
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "schedule": self.schedule.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "numpy_rng": json.dumps(self.rng.bit_generator.state),
+            "torch_rng": torch.get_rng_state(),
+        }
+        tmp = self.state_path.with_name("state.pt.tmp")
+        torch.save(payload, tmp)
+        os.replace(tmp, self.state_path)
+        save_checkpoint(self.run_dir / "model.pt", self.model, self.meta())
+
+    def meta(self) -> dict[str, Any]:
+        return {
+            "trained_steps": self.step,
+            "train_wall_seconds": round(self.wall_seconds, 1),
+            "train_config": json.dumps(self.cfg.to_dict()),
+            "device": str(self.device),
+            "precision": self.precision,
+            "torch": torch.__version__,
+        }
+
+    def resume(self) -> bool:
+        """Load ``state.pt`` if present; the stored config must match (apart from RESUMABLE_CHANGES)."""
+        if not self.state_path.is_file():
+            return False
+        payload = torch.load(self.state_path, map_location=self.device, weights_only=True)
+        stored = TrainConfig.from_dict(payload["config"]).to_dict()
+        current = self.cfg.to_dict()
+        diff = {k: (stored[k], current[k]) for k in current if k not in RESUMABLE_CHANGES and stored[k] != current[k]}
+        if diff:
+            raise ConfigError(f"{self.state_path}: cannot resume with a different config: {diff}")
+        self.model.load_state_dict(payload["model"], strict=True)
+        self.optimizer.load_state_dict(payload["optimizer"])
+        self.schedule.load_state_dict(payload["schedule"])
+        self.scaler.load_state_dict(payload["scaler"])
+        self.rng.bit_generator.state = json.loads(payload["numpy_rng"])
+        torch.set_rng_state(payload["torch_rng"].cpu())
+        self.step = int(payload["step"])
+        self.wall_seconds = float(payload["wall_seconds"])
+        return True
+
+    def _append_log(self, record: dict[str, Any]) -> None:
+        with open(self.run_dir / "log.jsonl", "a") as f:
+            f.write(json.dumps(record) + "\n")
+
+    # -- steps -------------------------------------------------------------------------------------
+    def train_step(self) -> StepStats:
+        cfg = self.cfg
+        start = time.perf_counter()
+        self.model.train()
+        seeds = self.rng.integers(cfg.pool_size, size=cfg.batch_size) + cfg.train_seed
+        batch = make_batch([self.cache.get(int(s)) for s in seeds], cfg, self.rng)
+        depths = batch_depths(batch, cfg.num_depth, self.device)
+        images = standardize_images(batch.images.to(self.device))
+        gt = batch.gt_depth.to(self.device)
+        with autocast(self.device, self.precision):
+            logits = self.model(images, batch.src_P_ref.to(self.device), depths)
+        loss = depth_cross_entropy(logits, gt, depths)
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        self.scaler.unscale_(self.optimizer)
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), 10.0)
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.schedule.step()
+        with torch.no_grad():
+            index, valid = depth_to_bin(gt, depths)
+            hit = ((logits.argmax(1) - index).abs() <= 1) & valid
+            acc = float(hit.sum() / valid.sum().clamp(min=1))
+        self.step += 1
+        seconds = time.perf_counter() - start
+        self.wall_seconds += seconds
+        return StepStats(self.step, float(loss.detach()), acc, self.schedule.get_last_lr()[0], seconds)
+
+    @torch.no_grad()
+    def validate(self, figure: bool = True) -> dict[str, float]:
+        """Depth figures on the held-out validation scenes (seeds >= EVAL_SEED_OFFSET), forward sweep."""
+        cfg = self.cfg
+        self.model.eval()
+        preds, gts, rows = [], [], []
+        for i in range(cfg.val_scenes):
+            seed = cfg.val_seed + i
+            scene = self.val_cache.get(seed)
+            batch = make_batch([scene], cfg.with_overrides(random_sweep=False), np.random.default_rng(seed))
+            depths = batch_depths(batch, cfg.num_depth, self.device)
+            with autocast(self.device, self.precision):
+                logits = self.model(standardize_images(batch.images.to(self.device)),
+                                    batch.src_P_ref.to(self.device), depths)
+            pred = index_to_depth(logits.float().argmax(1).float(), depths)
+            preds.append(pred.cpu())
+            gts.append(batch.gt_depth)
+            rows.append((batch.images[0, 0].permute(1, 2, 0).numpy(), batch.gt_depth[0].numpy(), pred[0].cpu().numpy()))
+        figures = depth_figures(torch.cat(preds), torch.cat(gts))
+        if figure:
+            from mvs.training.figures import validation_figure
+
+            out = self.run_dir / "val" / f"step_{self.step:06d}.png"
+            validation_figure(rows[:4], out)
+        return figures
+
+    def run(self, max_steps: int | None = None) -> list[StepStats]:
+        """Train up to ``cfg.steps`` (or ``max_steps`` more steps), checkpointing and validating as configured."""
+        cfg = self.cfg
+        stats: list[StepStats] = []
+        end = cfg.steps if max_steps is None else min(cfg.steps, self.step + max_steps)
+        while self.step < end:
+            s = self.train_step()
+            stats.append(s)
+            self.recent.append(s)
+            if s.step % cfg.log_every == 0 or s.step == cfg.steps:
+                recent, self.recent = self.recent, []
+                rec = {
+                    "step": s.step,
+                    "loss": round(float(np.mean([r.loss for r in recent])), 5),
+                    "bin_accuracy": round(float(np.mean([r.bin_accuracy for r in recent])), 4),
+                    "lr": s.lr,
+                    "sec_per_step": round(float(np.mean([r.seconds for r in recent])), 3),
+                    "wall_seconds": round(self.wall_seconds, 1),
+                }
+                self._append_log(rec)
+                self.log(json.dumps(rec))
+            if s.step % cfg.val_every == 0 or s.step == cfg.steps:
+                val = self.validate()
+                rec = {"step": s.step, "validation": val}
+                self._append_log(rec)
+                self.log(json.dumps(rec))
+            if s.step % cfg.checkpoint_every == 0 or s.step == end:
+                self.save_state()
+        return stats

@@ -1,0 +1,59 @@
+"""``nr2 train``: train NR2-Net on generated scenes (resumable)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+from mvs.training.config import TrainConfig
+from mvs.training.trainer import Trainer
+from nr2_cli.output import info, stderr
+
+
+def train_cmd(
+    config: Path | None = typer.Option(None, "--config", "-c", help="Training config (.toml or .json)."),
+    run_dir: Path = typer.Option(Path("runs/nr2"), "--run-dir", help="Run folder (state, log, figures)."),
+    cache_dir: Path | None = typer.Option(None, "--cache-dir", help="Cache of generated scenes (default: RUN/cache)."),
+    steps: int | None = typer.Option(None, help="Override the total number of steps."),
+    non_local: bool | None = typer.Option(None, "--non-local/--baseline", help="Full NR2-Net or the Baseline."),
+    threads: int | None = typer.Option(None, help="Torch CPU threads."),
+    device: str | None = typer.Option(None, help="auto, cpu, cuda."),
+    fresh: bool = typer.Option(False, "--fresh", help="Ignore an existing state in the run folder."),
+) -> None:
+    """Train (or resume training) NR2-Net with cross-entropy over inverse-depth bins."""
+    cfg = TrainConfig.from_file(config) if config is not None else TrainConfig()
+    overrides: dict = {}
+    if steps is not None:
+        overrides["steps"] = steps
+    if threads is not None:
+        overrides["threads"] = threads
+    if device is not None:
+        overrides["device"] = device
+    if non_local is not None:
+        overrides["model_non_local"] = non_local
+    cfg = cfg.with_overrides(**overrides)
+    trainer = Trainer(cfg, run_dir, cache_dir if cache_dir is not None else run_dir / "cache")
+    if not fresh and trainer.resume():
+        info(f"resumed {run_dir} at step {trainer.step}")
+    with Progress(
+        TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[status]}"),
+        TimeRemainingColumn(), console=stderr,
+    ) as bar:
+        task = bar.add_task("train", total=cfg.steps, completed=trainer.step, status="")
+
+        def log(line: str) -> None:
+            bar.console.print(line, highlight=False)
+            bar.update(task, completed=trainer.step, status=line[:60])
+
+        trainer.log = log
+        while trainer.step < cfg.steps:
+            stats = trainer.run(max_steps=1)
+            s = stats[-1]
+            bar.update(task, completed=trainer.step, status=f"loss {s.loss:.3f} acc {s.bin_accuracy:.2f}")
+    info(f"done: {trainer.step} steps; checkpoint {run_dir / 'model.pt'}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("train")(train_cmd)

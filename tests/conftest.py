@@ -1,0 +1,11 @@
+"""Shared test setup: the tests folder on sys.path (for the scene helpers) and one torch thread."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+torch.set_num_threads(1)

@@ -1,0 +1,186 @@
+"""NR2-Net: shapes, gradients, Baseline vs Full, sweep direction, online WTA, checkpoints, loss."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from mvs.errors import CheckpointError, ConfigError
+from mvs.inference import DepthEstimator, InferenceOptions, OnlineWTA, index_to_depth, sweep_hypotheses
+from mvs.io.cams import Camera
+from mvs.model import NR2Config, build_model
+from mvs.model.checkpoint import load_model, save_checkpoint
+from mvs.model.features import standardize_images
+from mvs.model.loss import depth_cross_entropy, depth_to_bin
+
+TINY = NR2Config(block_size=4)
+
+
+def _inputs(B: int = 1, V: int = 3, H: int = 16, W: int = 24, D: int = 10, seed: int = 0):
+    gen = torch.Generator().manual_seed(seed)
+    images = standardize_images(torch.rand(B, V, 3, H, W, generator=gen) * 255)
+    T = torch.eye(4).repeat(B, V - 1, 1, 1)
+    T[..., 0, 3] = torch.linspace(2.0, 6.0, V - 1)  # sideways baselines in pixel-depth units
+    depths = sweep_hypotheses(torch.full((B,), 1.0), torch.full((B,), 5.0), D, "forward")
+    return images, T, depths
+
+
+def test_forward_shapes_and_parameter_count() -> None:
+    torch.manual_seed(0)
+    model = build_model(NR2Config())
+    images, T, depths = _inputs(D=12)
+    logits = model(images, T, depths)
+    assert logits.shape == (1, 12, 16, 24)
+    assert 200_000 < sum(p.numel() for p in model.parameters()) < 320_000
+
+
+@pytest.mark.parametrize("non_local_cell", [0, 2, 4])
+def test_gradients_reach_every_parameter(non_local_cell: int) -> None:
+    torch.manual_seed(0)
+    model = build_model(dataclasses.replace(TINY, non_local_cell=non_local_cell)).train()
+    images, T, depths = _inputs(D=10)
+    gt = torch.full((1, 16, 24), 2.0)
+    loss = depth_cross_entropy(model(images, T, depths), gt, depths)
+    loss.backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not torch.any(p.grad != 0)]
+    assert missing == []
+    assert any(n.startswith("attention.") for n, _ in model.named_parameters())
+
+
+def test_baseline_and_full_differ_only_in_the_non_local_parts() -> None:
+    full = build_model(NR2Config(non_local=True))
+    base = build_model(NR2Config(non_local=False))
+    f_shapes = {k: v.shape for k, v in full.state_dict().items()}
+    b_shapes = {k: v.shape for k, v in base.state_dict().items()}
+    assert set(b_shapes) < set(f_shapes)
+    assert all(f_shapes[k] == s for k, s in b_shapes.items())
+    extra = sorted(set(f_shapes) - set(b_shapes))
+    assert extra and all(k.startswith("attention.") or k.startswith("regularizer.cells.0.conv_a") for k in extra)
+    # With the attention module's input gate shut, B(t) stays zero and Full computes exactly the Baseline.
+    torch.manual_seed(1)
+    base = build_model(dataclasses.replace(TINY, non_local=False))
+    full = build_model(TINY)
+    full.load_state_dict(base.state_dict(), strict=False)
+    with torch.no_grad():
+        full.attention.gates.weight.zero_()
+        full.attention.gates.bias.fill_(-1e4)
+    images, T, depths = _inputs(D=9)
+    with torch.no_grad():
+        assert torch.allclose(full(images, T, depths), base(images, T, depths), atol=1e-6)
+        full.attention.gates.bias.fill_(0.0)
+        assert not torch.allclose(full(images, T, depths), base(images, T, depths), atol=1e-4)
+
+
+def test_sweep_reversal_gives_reversed_hypotheses() -> None:
+    fwd = sweep_hypotheses(torch.tensor([0.5]), torch.tensor([8.0]), 16, "forward")
+    bwd = sweep_hypotheses(torch.tensor([0.5]), torch.tensor([8.0]), 16, "backward")
+    assert torch.equal(bwd, fwd.flip(1))
+    assert fwd[0, 0] == pytest.approx(0.5) and bwd[0, 0] == pytest.approx(8.0)
+    # The same fractional index maps to the same depth through either order.
+    idx = torch.tensor([[[3.25]]])
+    assert index_to_depth(idx, fwd).item() == pytest.approx(index_to_depth(15 - idx, bwd).item(), rel=1e-6)
+    with pytest.raises(ConfigError, match="sweep"):
+        sweep_hypotheses(torch.tensor([1.0]), torch.tensor([2.0]), 4, "sideways")
+
+
+def test_online_wta_equals_full_softmax_on_random_logits() -> None:
+    torch.manual_seed(0)
+    logits = torch.randn(2, 37, 5, 7) * 4
+    wta = OnlineWTA(radius=2)
+    for k in range(logits.shape[1]):
+        wta.update(logits[:, k])
+    index, conf, lse, refined = wta.result()
+    prob = logits.softmax(1)
+    assert torch.equal(index, logits.argmax(1))
+    assert torch.allclose(conf, prob.max(1).values, atol=1e-5)
+    assert torch.allclose(lse, logits.logsumexp(1), atol=1e-5)
+    ks = torch.arange(37).view(1, -1, 1, 1).float()
+    near = ((ks - index.unsqueeze(1)).abs() <= 2).float()
+    expected = (prob * near * ks).sum(1) / (prob * near).sum(1)
+    assert torch.allclose(refined, expected, atol=1e-5)
+
+
+def test_online_wta_does_not_overflow() -> None:
+    wta = OnlineWTA()
+    for value in (1000.0, 1000.0, 999.0):
+        wta.update(torch.full((1, 2, 2), value))
+    _, conf, lse, _ = wta.result()
+    assert torch.isfinite(lse).all() and torch.allclose(conf, torch.full_like(conf, 1 / (2 + np.exp(-1))))
+
+
+def _camera(tx: float) -> Camera:
+    K = np.array([[20.0, 0, 11.5], [0, 20.0, 7.5], [0, 0, 1]])
+    E = np.eye(4)
+    E[0, 3] = tx
+    return Camera(K=K, cam_T_world=E, depth_min=1.0, depth_max=5.0)
+
+
+def test_streaming_estimator_equals_full_volume_softmax() -> None:
+    torch.manual_seed(0)
+    model = build_model(TINY).eval()
+    rng = np.random.default_rng(0)
+    est = DepthEstimator(model, InferenceOptions(num_depth=11, precision="fp32", device="cpu", refine_radius=0))
+    for v, tx in enumerate((0.0, -0.2, 0.3)):
+        est.add_view(v, rng.integers(0, 255, (16, 24, 3), dtype=np.uint8), _camera(tx))
+    streamed = torch.stack([logit for _, logit in est.stream(0, [1, 2])], dim=1)
+    images = torch.stack([torch.from_numpy(est._images[v]).permute(2, 0, 1) for v in (0, 1, 2)]).unsqueeze(0)
+    from mvs.geometry import relative_projection
+
+    T = torch.stack([torch.from_numpy(relative_projection(_camera(tx), _camera(0.0))).float()
+                     for tx in (-0.2, 0.3)]).unsqueeze(0)
+    with torch.no_grad():
+        full = model(standardize_images(images), T, est.hypotheses(0))
+    assert torch.allclose(streamed, full, atol=1e-5)
+    result = est.estimate(0, [1, 2])
+    prob = full.softmax(1)
+    expected_depth = est.hypotheses(0)[0][full.argmax(1)[0]]
+    assert np.allclose(result.confidence, prob.max(1).values[0].numpy(), atol=1e-5)
+    assert np.allclose(result.depth, expected_depth.numpy(), rtol=1e-5)
+
+
+def test_checkpoint_round_trip_and_mismatch(tmp_path) -> None:
+    torch.manual_seed(0)
+    model = build_model(TINY)
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, model, {"note": "test"})
+    loaded, meta = load_model(path, expected=TINY)
+    assert meta == {"note": "test"}
+    pairs = zip(model.state_dict().values(), loaded.state_dict().values(), strict=True)
+    assert all(torch.equal(a, b) for a, b in pairs)
+    with pytest.raises(CheckpointError, match="non_local"):
+        load_model(path, expected=dataclasses.replace(TINY, non_local=False))
+    payload = torch.load(path, weights_only=True)
+    payload["config"]["lstm_hidden"] = [8, 8, 8, 8, 8]
+    torch.save(payload, tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match="weights do not match"):
+        load_model(tmp_path / "bad.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="junk.pt"):
+        load_model(tmp_path / "junk.pt")
+    with pytest.raises(CheckpointError, match="not found"):
+        load_model(tmp_path / "missing.pt")
+
+
+def test_depth_to_bin_and_loss() -> None:
+    depths = sweep_hypotheses(torch.tensor([1.0]), torch.tensor([4.0]), 4, "forward")  # inv 1, .75, .5, .25
+    gt = torch.tensor([[[1.0, 1 / 0.74, 2.0, 100.0, 0.0]]])
+    index, valid = depth_to_bin(gt, depths)
+    assert index[0, 0, :3].tolist() == [0, 1, 2]
+    assert valid[0, 0].tolist() == [True, True, True, False, False]
+    logits = torch.zeros(1, 4, 1, 5)
+    assert depth_cross_entropy(logits, gt, depths).item() == pytest.approx(np.log(4))
+    index_b, _ = depth_to_bin(gt, depths.flip(1))
+    assert index_b[0, 0, :3].tolist() == [3, 2, 1]
+
+
+def test_config_validation_and_round_trip() -> None:
+    cfg = NR2Config(non_local_cell=3, block_size=6)
+    assert NR2Config.from_dict(cfg.to_dict()) == cfg
+    for bad in ({"non_local_cell": 5}, {"block_size": 7}, {"sweep": "up"}, {"lstm_hidden": (1, 2)}):
+        with pytest.raises(ConfigError):
+            NR2Config(**bad)
+    with pytest.raises(ConfigError, match="unknown"):
+        NR2Config.from_dict({"colour": 1})
