@@ -97,38 +97,54 @@ def _floats(tokens: list[str], path: Path, line_no: int, what: str) -> list[floa
     return values
 
 
-def validate_camera(cam: Camera, source: str) -> None:
-    """Refuse a physically impossible camera.
-
-    Raises:
-        CameraError: non-finite values, singular K, non-orthonormal rotation, bad depth range.
-    """
-    K, E = cam.K, cam.cam_T_world
-    if K.shape != (3, 3) or E.shape != (4, 4):
-        raise CameraError(f"{source}: K must be 3x3 and the extrinsic 4x4, got {K.shape} and {E.shape}")
+def _check_intrinsics(K: np.ndarray, source: str) -> None:
+    """Refuse a K (3, 3) that is not a finite, invertible pinhole matrix; ``source`` starts the message."""
+    if K.shape != (3, 3):
+        raise CameraError(f"{source}: intrinsic K must be 3x3, got {K.shape}")
     if not np.all(np.isfinite(K)):
         raise CameraError(f"{source}: intrinsic K has non-finite values: {K.tolist()}")
-    if not np.all(np.isfinite(E)):
-        raise CameraError(f"{source}: extrinsic has non-finite values: {E.tolist()}")
     if abs(np.linalg.det(K)) < 1e-9 or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise CameraError(f"{source}: intrinsic K is singular or has non-positive focal lengths: {K.tolist()}")
     if not np.allclose(K[2], [0, 0, 1], atol=1e-6):
         raise CameraError(f"{source}: last row of K must be [0 0 1], got {K[2].tolist()}")
-    R = E[:3, :3]
+
+
+def _check_extrinsic(cam_T_world: np.ndarray, source: str) -> None:
+    """Refuse a (4, 4) world -> camera matrix that is not a finite rigid transform."""
+    if cam_T_world.shape != (4, 4):
+        raise CameraError(f"{source}: extrinsic must be 4x4, got {cam_T_world.shape}")
+    if not np.all(np.isfinite(cam_T_world)):
+        raise CameraError(f"{source}: extrinsic has non-finite values: {cam_T_world.tolist()}")
+    R = cam_T_world[:3, :3]
     err = float(np.abs(R @ R.T - np.eye(3)).max())
     if err > ORTHONORMAL_TOL or np.linalg.det(R) < 0:
         raise CameraError(
             f"{source}: rotation of the extrinsic is not orthonormal (|R R^T - I| = {err:.2g}, "
             f"det = {np.linalg.det(R):.4f}); expected a rigid world->camera transform"
         )
-    if not np.allclose(E[3], [0, 0, 0, 1], atol=1e-6):
-        raise CameraError(f"{source}: last row of the extrinsic must be [0 0 0 1], got {E[3].tolist()}")
-    if not (math.isfinite(cam.depth_min) and math.isfinite(cam.depth_max)):
-        raise CameraError(f"{source}: depth range is not finite ({cam.depth_min}, {cam.depth_max})")
-    if cam.depth_min <= 0:
-        raise CameraError(f"{source}: depth_min must be > 0, got {cam.depth_min}")
-    if cam.depth_min >= cam.depth_max:
-        raise CameraError(f"{source}: depth_min {cam.depth_min} must be < depth_max {cam.depth_max}")
+    if not np.allclose(cam_T_world[3], [0, 0, 0, 1], atol=1e-6):
+        raise CameraError(f"{source}: last row of the extrinsic must be [0 0 0 1], got {cam_T_world[3].tolist()}")
+
+
+def _check_depth_range(depth_min: float, depth_max: float, source: str) -> None:
+    """Refuse a depth range that is not finite, not positive or empty."""
+    if not (math.isfinite(depth_min) and math.isfinite(depth_max)):
+        raise CameraError(f"{source}: depth range is not finite ({depth_min}, {depth_max})")
+    if depth_min <= 0:
+        raise CameraError(f"{source}: depth_min must be > 0, got {depth_min}")
+    if depth_min >= depth_max:
+        raise CameraError(f"{source}: depth_min {depth_min} must be < depth_max {depth_max}")
+
+
+def validate_camera(cam: Camera, source: str) -> None:
+    """Refuse a physically impossible camera; ``source`` (a file name) starts the message.
+
+    Raises:
+        CameraError: non-finite values, singular K, non-orthonormal rotation, bad depth range.
+    """
+    _check_intrinsics(cam.K, source)
+    _check_extrinsic(cam.cam_T_world, source)
+    _check_depth_range(cam.depth_min, cam.depth_max, source)
 
 
 def read_cam(path: str | os.PathLike) -> Camera:
@@ -145,7 +161,8 @@ def read_cam(path: str | os.PathLike) -> Camera:
     lines = [(i + 1, ln.strip()) for i, ln in enumerate(text.splitlines())]
     content = [(n, ln) for n, ln in lines if ln]
 
-    def section(keyword: str, rows: int, cols: int) -> tuple[np.ndarray, int]:
+    def section(keyword: str, rows: int, cols: int) -> tuple[np.ndarray, int, int]:
+        """The matrix after ``keyword``, the line number of the keyword, the index after the matrix."""
         idx = next((k for k, (_, ln) in enumerate(content) if ln.lower() == keyword), None)
         if idx is None:
             raise CameraError(f"{path}: missing '{keyword}' section")
@@ -157,10 +174,12 @@ def read_cam(path: str | os.PathLike) -> Camera:
             if len(vals) != cols:
                 raise CameraError(f"{path}:{n}: {keyword} row needs {cols} numbers, got {len(vals)}: {ln!r}")
             mat.append(vals)
-        return np.asarray(mat, dtype=np.float64), idx + 1 + rows
+        return np.asarray(mat, dtype=np.float64), content[idx][0], idx + 1 + rows
 
-    E, _ = section("extrinsic", 4, 4)
-    K, after_k = section("intrinsic", 3, 3)
+    E, e_line, _ = section("extrinsic", 4, 4)
+    K, k_line, after_k = section("intrinsic", 3, 3)
+    _check_extrinsic(E, f"{path}:{e_line}")
+    _check_intrinsics(K, f"{path}:{k_line}")
     if after_k >= len(content):
         raise CameraError(f"{path}: missing depth line (DEPTH_MIN DEPTH_INTERVAL [NUM_DEPTH [DEPTH_MAX]])")
     n, ln = content[after_k]
@@ -172,17 +191,11 @@ def read_cam(path: str | os.PathLike) -> Camera:
         dmax = vals[3]
     else:
         num = vals[2] if len(vals) == 3 else DEFAULT_NUM_DEPTH
-        if len(vals) == 3 and (num < 2 or num != int(num)):
+        if len(vals) == 3 and not (math.isfinite(num) and num >= 2 and num == int(num)):
             raise CameraError(f"{path}:{n}: NUM_DEPTH must be an integer >= 2, got {vals[2]}")
         dmax = dmin + (num - 1) * interval
-    cam = Camera(K=K, cam_T_world=E, depth_min=float(dmin), depth_max=float(dmax))
-    try:
-        validate_camera(cam, f"{path}:{n}" if len(vals) else str(path))
-    except CameraError as exc:
-        if "depth" in str(exc):
-            raise
-        raise CameraError(str(exc).replace(f"{path}:{n}", str(path))) from None
-    return cam
+    _check_depth_range(float(dmin), float(dmax), f"{path}:{n}")
+    return Camera(K=K, cam_T_world=E, depth_min=float(dmin), depth_max=float(dmax))
 
 
 def format_cam(cam: Camera, num_depth: int = DEFAULT_NUM_DEPTH) -> str:

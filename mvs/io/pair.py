@@ -15,11 +15,27 @@ PairList = dict[int, list[tuple[int, float]]]
 """reference id -> [(source id, score), ...], best first."""
 
 
+PairLines = dict[int, tuple[int, int]]
+"""reference id -> (line number of the reference id, line number of its source list), 1-based."""
+
+
 def read_pair(path: str | os.PathLike) -> PairList:
     """Read ``pair.txt`` (structure only; ids are checked against the scene by the scene loader).
 
     Raises:
         SceneError: naming the file, the line and what is wrong.
+    """
+    return read_pair_with_lines(path)[0]
+
+
+def read_pair_with_lines(path: str | os.PathLike) -> tuple[PairList, PairLines]:
+    """Read ``pair.txt`` and say on which lines each reference and its source list stand.
+
+    The line numbers let the scene loader name the line of an id that is not a view of the scene.
+
+    Raises:
+        SceneError: naming the file, the line and what is wrong (bad numbers, wrong counts,
+            a reference listed twice, a view listing itself or one source twice).
     """
     path = Path(path)
     try:
@@ -37,10 +53,18 @@ def read_pair(path: str | os.PathLike) -> PairList:
             raise SceneError(f"{path}:{n}: {what} must be an integer, got {tok!r}") from None
 
     n0, head = rows[0]
+    if len(head) != 1:
+        raise SceneError(f"{path}:{n0}: expected the number of views alone on the first line, got {' '.join(head)!r}")
     count = as_int(head[0], n0, "view count")
+    if count < 0:
+        raise SceneError(f"{path}:{n0}: view count must be >= 0, got {count}")
     if len(rows) != 1 + 2 * count:
-        raise SceneError(f"{path}: header says {count} views, so {1 + 2 * count} lines are expected, got {len(rows)}")
+        raise SceneError(
+            f"{path}: header (line {n0}) says {count} views, so {1 + 2 * count} non-empty lines are expected, "
+            f"got {len(rows)}"
+        )
     pairs: PairList = {}
+    where: PairLines = {}
     for v in range(count):
         n_ref, ref_tokens = rows[1 + 2 * v]
         n_src, src_tokens = rows[2 + 2 * v]
@@ -48,13 +72,13 @@ def read_pair(path: str | os.PathLike) -> PairList:
             raise SceneError(f"{path}:{n_ref}: expected a single reference id, got {' '.join(ref_tokens)!r}")
         ref = as_int(ref_tokens[0], n_ref, "reference id")
         if ref in pairs:
-            raise SceneError(f"{path}:{n_ref}: reference id {ref} appears twice")
+            raise SceneError(f"{path}:{n_ref}: reference id {ref} appears twice (first on line {where[ref][0]})")
         k = as_int(src_tokens[0], n_src, "source count")
-        if len(src_tokens) != 1 + 2 * k:
+        if k < 0 or len(src_tokens) != 1 + 2 * k:
             raise SceneError(
                 f"{path}:{n_src}: says {k} source views, so {1 + 2 * k} values are expected, got {len(src_tokens)}"
             )
-        sources = []
+        sources: list[tuple[int, float]] = []
         for j in range(k):
             src = as_int(src_tokens[1 + 2 * j], n_src, "source id")
             try:
@@ -63,9 +87,12 @@ def read_pair(path: str | os.PathLike) -> PairList:
                 raise SceneError(f"{path}:{n_src}: score must be a number, got {src_tokens[2 + 2 * j]!r}") from None
             if src == ref:
                 raise SceneError(f"{path}:{n_src}: view {ref} lists itself as a source view")
+            if any(s == src for s, _ in sources):
+                raise SceneError(f"{path}:{n_src}: view {ref} lists source view {src} twice")
             sources.append((src, score))
         pairs[ref] = sources
-    return pairs
+        where[ref] = (n_ref, n_src)
+    return pairs, where
 
 
 def format_pair(pairs: PairList) -> str:

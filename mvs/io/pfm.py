@@ -6,6 +6,7 @@ the byte order (negative = little endian), then float32 rows stored bottom-to-to
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -35,7 +36,11 @@ def read_pfm(path: str | os.PathLike) -> np.ndarray:
         PFMError: naming the file and what is wrong.
     """
     path = Path(path)
-    with open(path, "rb") as f:
+    try:
+        f = open(path, "rb")
+    except OSError as exc:
+        raise PFMError(f"{path}: cannot open PFM file ({exc})") from exc
+    with f:
         magic = _read_token_line(f, path)
         if magic not in ("Pf", "PF"):
             raise PFMError(f"{path}: not a PFM file (magic {magic!r}, expected 'Pf' or 'PF')")
@@ -43,18 +48,21 @@ def read_pfm(path: str | os.PathLike) -> np.ndarray:
         dims = _read_token_line(f, path).split()
         if len(dims) == 1:  # some writers put W and H on separate lines
             dims.append(_read_token_line(f, path))
+        if len(dims) != 2:
+            raise PFMError(f"{path}: malformed PFM header (size line {' '.join(dims)!r}, expected 'W H')")
         try:
             width, height = int(dims[0]), int(dims[1])
             scale = float(_read_token_line(f, path))
         except ValueError as exc:
             raise PFMError(f"{path}: malformed PFM header ({exc})") from exc
-        if width <= 0 or height <= 0 or scale == 0:
+        if width <= 0 or height <= 0 or scale == 0 or not math.isfinite(scale):
             raise PFMError(f"{path}: invalid PFM size {width}x{height} or scale {scale}")
         dtype = "<f4" if scale < 0 else ">f4"
         count = width * height * channels
-        data = np.frombuffer(f.read(count * 4), dtype=dtype)
-    if data.size != count:
-        raise PFMError(f"{path}: truncated PFM data ({data.size} of {count} values)")
+        raw = f.read(count * 4)
+    if len(raw) != count * 4:
+        raise PFMError(f"{path}: truncated PFM data ({len(raw)} of {count * 4} bytes for {width}x{height}x{channels})")
+    data = np.frombuffer(raw, dtype=dtype)
     shape = (height, width) if channels == 1 else (height, width, 3)
     return np.flipud(data.reshape(shape)).astype(np.float32)
 
