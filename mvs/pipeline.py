@@ -20,7 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mvs.errors import ConfigError, MVSError
+from mvs.errors import ConfigError, MVSError, SceneError
 from mvs.inference import DepthEstimator, InferenceOptions
 from mvs.io.cams import write_cam
 from mvs.io.pfm import write_pfm
@@ -44,7 +44,7 @@ class ReconstructParams:
     Attributes:
         num_depth: depth planes D.
         max_dim: longest image side after downscaling (the resolution policy of :func:`mvs.scene.processed_size`).
-        views: reference views to compute (None = all); their source views are taken among them.
+        views: reference views to compute (None = all); every view of the scene can serve as a source.
         num_src: source views per reference.
         fusion: "nr2" (dynamic thresholds), "d2hc" (dynamic consistency, fixed probability) or "fixed".
         precision: "auto", "fp32", "bf16", "fp16".
@@ -139,10 +139,10 @@ def estimate_depths(
     skip_existing: bool = True,
     on_view_written: Callable[[int, dict[str, Path]], None] | None = None,
 ) -> DepthReport:
-    """Depth and confidence for every view of a loaded scene, written to ``out_dir`` view by view.
+    """Depth and confidence for the reference views of a loaded scene, written to ``out_dir`` view by view.
 
     Args:
-        scene: a validated scene (its views are the references; sources are taken among them).
+        scene: a validated scene; ``params.views`` (or all its views) are the references.
         out_dir: output folder (created).
         params: reconstruction parameters.
         model: a loaded network.
@@ -156,9 +156,10 @@ def estimate_depths(
         (out / sub).mkdir(parents=True, exist_ok=True)
     estimator = DepthEstimator(model, InferenceOptions(**params.inference_kwargs()))
     report = DepthReport(precision=estimator.precision, device=str(estimator.device))
-    todo = [v for v in scene.view_ids if not (skip_existing and view_done(out, v))]
-    report.skipped = [v for v in scene.view_ids if v not in todo]
-    total = len(scene.view_ids)
+    refs = list(params.views) if params.views is not None else scene.view_ids
+    todo = [v for v in refs if not (skip_existing and view_done(out, v))]
+    report.skipped = [v for v in refs if v not in todo]
+    total = len(refs)
     done = len(report.skipped)
     if progress:
         progress(ProgressEvent("depth", done, total, message=f"{len(todo)} view(s) to compute, {done} already done"))
@@ -218,7 +219,11 @@ def reconstruct_depths(
     """Load and validate a scene (before any computation), then run the depth stage."""
     if progress:
         progress(ProgressEvent("loading", 0, 0, message=f"loading {scene_dir}"))
-    scene = load_scene(scene_dir, views=params.views)
+    scene = load_scene(scene_dir)
+    if params.views is not None:
+        unknown = sorted(set(params.views) - set(scene.view_ids))
+        if unknown:
+            raise SceneError(f"{scene_dir}: requested view(s) {unknown} are not in the scene (views {scene.view_ids})")
     if model is None:
         model = load_engine_model(checkpoint)
     report = estimate_depths(
