@@ -15,6 +15,10 @@ COMMAND_MODULES = [
     "nr2_cli.commands.reconstruct",
     "nr2_cli.commands.train",
     "nr2_cli.commands.importers",
+    "nr2_cli.commands.evaluate",
+    "nr2_cli.commands.fuse",
+    "nr2_cli.commands.synth",
+    "nr2_cli.commands.serve",
 ]
 
 app = typer.Typer(

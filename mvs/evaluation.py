@@ -1,0 +1,478 @@
+"""Depth-map evaluation against ground truth, per scene and overall, for several methods at once.
+
+Figures (over the pixels whose ground truth is valid, i.e. finite and > 0):
+
+- ``abs_rel``: mean of ``|d - gt| / gt``;
+- ``within_1``, ``within_2``, ``within_5``: shares of pixels with a relative error below 1 %, 2 %, 5 %;
+- ``coverage``: share of pixels with a prediction.
+
+A missing prediction (depth <= 0 or not finite, e.g. a plane-sweep pixel that no source view sees) counts as
+a prediction of 0, i.e. a relative error of 1: holes cost, so a method cannot gain by leaving out hard pixels.
+
+Resolution: the comparison is made at the prediction's resolution. The ground truth is resampled to it by
+nearest neighbour through the cameras: prediction pixel ``x`` looks up ground-truth pixel
+``round(K_gt K_pred^-1 x)``, where ``K_gt`` is the scene camera scaled to the ground-truth map's size. For a
+prediction made by resizing the image (:func:`mvs.scene.prepare_view`) this is a nearest-neighbour resize.
+
+Pooling: a scene's figures pool the pixels of all its evaluated views; the overall figures of a method are
+the mean over scenes (each scene weighs the same, whatever its size).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from mvs.baselines.plane_sweep_ncc import check_ncc_params, ncc_views
+from mvs.check import check_shape, require
+from mvs.errors import ConfigError, MVSError, SceneError
+from mvs.inference import DepthEstimator, InferenceOptions, select_sources
+from mvs.io.cams import Camera
+from mvs.io.images import image_size
+from mvs.io.pfm import read_pfm
+from mvs.model.checkpoint import load_model
+from mvs.scene import CAM_DIR, GT_DEPTH_DIR, IMAGE_DIR, PAIR_FILE, Scene, load_scene, prepare_view
+
+THRESHOLDS = (0.01, 0.02, 0.05)
+"""Relative error thresholds of the ``within_*`` figures."""
+
+NCC_LABEL = "ncc"
+
+
+@dataclass(frozen=True)
+class DepthScores:
+    """Sums from which the figures of a set of pixels follow; scores of disjoint sets add up.
+
+    Attributes:
+        pixels: pixels with valid ground truth.
+        covered: of those, pixels with a prediction.
+        rel_sum: sum of the relative errors (1 for a missing prediction).
+        below: numbers of pixels with a relative error below each of :data:`THRESHOLDS`.
+    """
+
+    pixels: int = 0
+    covered: int = 0
+    rel_sum: float = 0.0
+    below: tuple[int, ...] = (0,) * len(THRESHOLDS)
+
+    def __add__(self, other: DepthScores) -> DepthScores:
+        return DepthScores(
+            self.pixels + other.pixels,
+            self.covered + other.covered,
+            self.rel_sum + other.rel_sum,
+            tuple(a + b for a, b in zip(self.below, other.below, strict=True)),
+        )
+
+    @property
+    def abs_rel(self) -> float:
+        """Mean relative error; NaN without pixels."""
+        return self.rel_sum / self.pixels if self.pixels else math.nan
+
+    @property
+    def coverage(self) -> float:
+        """Share of pixels with a prediction; NaN without pixels."""
+        return self.covered / self.pixels if self.pixels else math.nan
+
+    def within(self, threshold: float) -> float:
+        """Share of pixels with a relative error below ``threshold`` (one of :data:`THRESHOLDS`)."""
+        require(threshold in THRESHOLDS, ConfigError, f"threshold must be one of {THRESHOLDS}, got {threshold}")
+        return self.below[THRESHOLDS.index(threshold)] / self.pixels if self.pixels else math.nan
+
+    def figures(self) -> dict[str, float]:
+        """``abs_rel``, ``within_1``, ``within_2``, ``within_5`` and ``coverage`` (NaN without pixels)."""
+        out = {"abs_rel": self.abs_rel}
+        out.update({_within_key(t): self.within(t) for t in THRESHOLDS})
+        out["coverage"] = self.coverage
+        return out
+
+
+def _within_key(threshold: float) -> str:
+    return f"within_{round(threshold * 100):d}"
+
+
+FIGURES = ("abs_rel", *(_within_key(t) for t in THRESHOLDS), "coverage")
+"""The names of the figures, in table order."""
+
+
+def depth_scores(depth: np.ndarray, gt: np.ndarray) -> DepthScores:
+    """Score one predicted depth map against ground truth at the same resolution.
+
+    Args:
+        depth: (H, W) predicted metric depth; <= 0 or non-finite = no prediction.
+        gt: (H, W) ground-truth depth; <= 0 or non-finite = unknown (pixel not scored).
+
+    Returns:
+        The sums over the pixels with valid ground truth.
+    """
+    check_shape(depth, "H W", "depth")
+    check_shape(gt, "H W", "gt", {"H": depth.shape[0], "W": depth.shape[1]})
+    gt = np.asarray(gt, dtype=np.float64)
+    pred = np.asarray(depth, dtype=np.float64)
+    valid = np.isfinite(gt) & (gt > 0)
+    gt_v, pred_v = gt[valid], pred[valid]
+    predicted = np.isfinite(pred_v) & (pred_v > 0)
+    rel = np.where(predicted, np.abs(np.where(predicted, pred_v, 0.0) - gt_v) / gt_v, 1.0)
+    return DepthScores(
+        pixels=int(valid.sum()),
+        covered=int(predicted.sum()),
+        rel_sum=float(rel.sum()),
+        below=tuple(int((rel < t).sum()) for t in THRESHOLDS),
+    )
+
+
+def resample_gt(gt: np.ndarray, gt_cam: Camera, pred_cam: Camera, pred_size: tuple[int, int]) -> np.ndarray:
+    """Nearest-neighbour ground truth at the prediction's pixels.
+
+    Args:
+        gt: (Hg, Wg) ground-truth depth.
+        gt_cam: the camera at the ground truth's resolution.
+        pred_cam: the camera of the prediction (same pose, K at the prediction's resolution).
+        pred_size: (W, H) of the prediction.
+
+    Returns:
+        (H, W) float32; 0 where the pixel falls outside the ground-truth map.
+    """
+    check_shape(gt, "Hg Wg", "gt")
+    width, height = pred_size
+    if (width, height) == (gt.shape[1], gt.shape[0]) and np.allclose(gt_cam.K, pred_cam.K, atol=1e-9):
+        return np.asarray(gt, dtype=np.float32)
+    gt_K_pred = gt_cam.K @ np.linalg.inv(pred_cam.K)
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    mapped = gt_K_pred @ pixels
+    cols = np.floor(mapped[0] / mapped[2] + 0.5).astype(np.int64)
+    rows = np.floor(mapped[1] / mapped[2] + 0.5).astype(np.int64)
+    inside = (cols >= 0) & (cols < gt.shape[1]) & (rows >= 0) & (rows < gt.shape[0])
+    out = np.zeros(width * height, dtype=np.float32)
+    out[inside] = gt[rows[inside], cols[inside]]
+    return out.reshape(height, width)
+
+
+@dataclass(frozen=True)
+class DepthPrediction:
+    """One view's predicted depth.
+
+    Attributes:
+        view_id: the reference view.
+        depth: (H, W) float32 metric depth (<= 0 = no prediction).
+        camera: the camera at the depth map's resolution (same pose as the scene's).
+        seconds: wall time spent on this view.
+    """
+
+    view_id: int
+    depth: np.ndarray
+    camera: Camera
+    seconds: float
+
+
+class Method(Protocol):
+    """A depth estimator under evaluation: predictions for the given reference views of a scene."""
+
+    def __call__(self, scene: Scene, view_ids: Sequence[int]) -> Iterable[DepthPrediction]: ...
+
+
+@dataclass(frozen=True)
+class NCCMethod:
+    """The plane-sweep NCC baseline (:mod:`mvs.baselines.plane_sweep_ncc`) as an evaluation method."""
+
+    num_depth: int = 256
+    max_dim: int = 640
+    num_src: int = 4
+    window: int = 7
+    best_k: int = 2
+    device: str = "auto"
+
+    def __post_init__(self) -> None:
+        check_ncc_params(self.num_depth, self.window, self.best_k, self.num_src)
+
+    def __call__(self, scene: Scene, view_ids: Sequence[int]) -> Iterator[DepthPrediction]:
+        for est in ncc_views(
+            scene,
+            self.num_depth,
+            self.max_dim,
+            views=view_ids,
+            num_src=self.num_src,
+            window=self.window,
+            best_k=self.best_k,
+            device=self.device,
+        ):
+            yield DepthPrediction(est.view_id, est.depth, est.camera, est.seconds)
+
+
+class NetworkMethod:
+    """A trained NR2-Net checkpoint as an evaluation method (:class:`mvs.inference.DepthEstimator`).
+
+    The checkpoint is loaded when the method is built, so a bad file fails before any scene is processed.
+    """
+
+    def __init__(
+        self,
+        checkpoint: str | os.PathLike | None,
+        num_depth: int = 256,
+        max_dim: int = 640,
+        num_src: int = 4,
+        device: str = "auto",
+        precision: str = "auto",
+    ) -> None:
+        self.checkpoint = None if checkpoint is None else Path(checkpoint)
+        self.model, self.meta = load_model(self.checkpoint)
+        self.max_dim = max_dim
+        self.options = InferenceOptions(num_depth=num_depth, num_src=num_src, device=device, precision=precision)
+
+    def __call__(self, scene: Scene, view_ids: Sequence[int]) -> Iterator[DepthPrediction]:
+        estimator = DepthEstimator(self.model, self.options)
+        sources = {v: select_sources(scene.view(v).sources, scene.views, self.options.num_src) for v in view_ids}
+        uses: dict[int, int] = {}
+        for v in view_ids:
+            for s in [v, *sources[v]]:
+                uses[s] = uses.get(s, 0) + 1
+        for v in sorted(uses):
+            estimator.add_view(v, *prepare_view(scene, v, self.max_dim))
+        for v in view_ids:
+            result = estimator.estimate(v, sources[v])
+            yield DepthPrediction(v, result.depth, estimator.camera(v), result.seconds)
+            for s in [v, *sources[v]]:  # free the features no later view needs
+                uses[s] -= 1
+                if uses[s] == 0:
+                    estimator.release([s])
+
+
+@dataclass(frozen=True)
+class SceneResult:
+    """One method on one scene.
+
+    Attributes:
+        scene: the scene folder. method: the method's label.
+        views: ids of the evaluated views (those with a ground-truth depth map).
+        scores: pooled over those views. seconds: total wall time of the method on them.
+    """
+
+    scene: Path
+    method: str
+    views: tuple[int, ...]
+    scores: DepthScores
+    seconds: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            **_json_figures(self.scores.figures()),
+            "pixels": self.scores.pixels,
+            "views": len(self.views),
+            "seconds_per_view": round(self.seconds / len(self.views), 4) if self.views else None,
+        }
+
+
+def _json_figures(figures: Mapping[str, float]) -> dict[str, float | None]:
+    """Figures with NaN as None (JSON has no NaN)."""
+    return {k: (None if math.isnan(v) else round(v, 6)) for k, v in figures.items()}
+
+
+@dataclass
+class EvaluationTable:
+    """Results of several methods on several scenes.
+
+    Attributes:
+        scenes: the scene folders, in evaluation order. methods: the labels, in order.
+        results: one entry per (scene, method).
+        settings: parameters worth recording with the figures.
+    """
+
+    scenes: list[Path]
+    methods: list[str]
+    results: list[SceneResult] = field(default_factory=list)
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    def result(self, scene: Path, method: str) -> SceneResult:
+        """The result of ``method`` on ``scene``."""
+        for r in self.results:
+            if r.scene == scene and r.method == method:
+                return r
+        raise ConfigError(f"no result for method {method!r} on scene {scene}")
+
+    def scene_name(self, scene: Path) -> str:
+        """The folder name, or the whole path where two evaluated scenes share a name."""
+        names = [s.name for s in self.scenes]
+        return scene.name if names.count(scene.name) == 1 else str(scene)
+
+    def overall(self, method: str) -> dict[str, float]:
+        """Mean over scenes (with at least one scored pixel) of each figure, plus totals."""
+        rows = [r for r in self.results if r.method == method]
+        scored = [r for r in rows if r.scores.pixels]
+        out = {k: float(np.mean([r.scores.figures()[k] for r in scored])) if scored else math.nan for k in FIGURES}
+        views = sum(len(r.views) for r in rows)
+        out["scenes"] = len(scored)
+        out["views"] = views
+        out["pixels"] = sum(r.scores.pixels for r in rows)
+        out["seconds_per_view"] = sum(r.seconds for r in rows) / views if views else math.nan
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready summary: settings, per-scene figures per method and the overall figures per method."""
+        overall = {}
+        for m in self.methods:
+            o = self.overall(m)
+            overall[m] = {
+                **_json_figures({k: o[k] for k in FIGURES}),
+                "scenes": o["scenes"],
+                "views": o["views"],
+                "pixels": o["pixels"],
+                "seconds_per_view": None if math.isnan(o["seconds_per_view"]) else round(o["seconds_per_view"], 4),
+            }
+        return {
+            "settings": dict(self.settings),
+            "methods": list(self.methods),
+            "scenes": [
+                {
+                    "scene": str(s),
+                    "name": self.scene_name(s),
+                    "methods": {m: self.result(s, m).to_dict() for m in self.methods},
+                }
+                for s in self.scenes
+            ],
+            "overall": overall,
+        }
+
+    def write_json(self, path: str | os.PathLike) -> None:
+        """Write :meth:`to_dict` to ``path`` atomically."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        os.replace(tmp, path)
+
+
+def _is_scene(path: Path) -> bool:
+    return (path / IMAGE_DIR).is_dir() and (path / CAM_DIR).is_dir() and (path / PAIR_FILE).is_file()
+
+
+def find_scenes(paths: Sequence[str | os.PathLike]) -> list[Path]:
+    """Expand each path into scene folders: the path itself if it is a scene, else its sub-folders that are.
+
+    Raises:
+        SceneError: a path that does not exist, or is neither a scene nor a folder containing scenes.
+    """
+    scenes: list[Path] = []
+    for raw in paths:
+        path = Path(raw)
+        require(path.exists(), SceneError, f"{path}: scene folder does not exist")
+        require(path.is_dir(), SceneError, f"{path}: expected a scene folder or a folder of scenes, found a file")
+        if _is_scene(path):
+            found = [path]
+        else:
+            found = [child for child in sorted(path.iterdir()) if child.is_dir() and _is_scene(child)]
+            require(
+                bool(found),
+                SceneError,
+                f"{path}: neither a scene ({IMAGE_DIR}/, {CAM_DIR}/, {PAIR_FILE}) nor a folder of scenes",
+            )
+        scenes.extend(p for p in found if p not in scenes)
+    return scenes
+
+
+def _views_with_gt(scene: Scene) -> list[int]:
+    """The views of a scene that have a ground-truth depth map (raises if there are none)."""
+    require(
+        scene.gt_depth_dir is not None,
+        SceneError,
+        f"{scene.root}: no {GT_DEPTH_DIR}/ folder; evaluation needs ground-truth depth maps",
+    )
+    views = [v for v in scene.view_ids if scene.gt_depth_path(v) is not None]
+    require(
+        bool(views),
+        SceneError,
+        f"{scene.root / GT_DEPTH_DIR}: no ground-truth depth map named like a view ({{id:08d}}.pfm); "
+        f"views are {scene.view_ids[:10]}",
+    )
+    return views
+
+
+def _read_gt(scene: Scene, view_id: int) -> tuple[np.ndarray, Camera]:
+    """The ground-truth depth of a view, and the scene camera scaled to its resolution."""
+    path = scene.gt_depth_path(view_id)
+    gt = read_pfm(path)
+    require(gt.ndim == 2, SceneError, f"{path}: ground-truth depth must have one channel, got shape {gt.shape}")
+    view = scene.view(view_id)
+    width, height = view.image_size if view.image_size is not None else image_size(view.image_path)
+    return gt, view.camera.scaled(gt.shape[1] / width, gt.shape[0] / height)
+
+
+def score_prediction(scene: Scene, prediction: DepthPrediction, method: str = "method") -> DepthScores:
+    """Score one predicted view against the scene's ground truth (resampled to the prediction's pixels).
+
+    Raises:
+        MVSError: the prediction's camera has another pose than the scene's view.
+        ShapeError: the depth map is not (H, W).
+    """
+    view_id = prediction.view_id
+    check_shape(prediction.depth, "H W", f"{method}: depth of view {view_id}")
+    cam_T_world = scene.camera(view_id).cam_T_world
+    require(
+        np.allclose(prediction.camera.cam_T_world, cam_T_world, atol=1e-6),
+        MVSError,
+        f"{method}: view {view_id}: the prediction's camera pose differs from the scene's "
+        f"({scene.root / CAM_DIR / f'{view_id:08d}_cam.txt'})",
+    )
+    gt, gt_cam = _read_gt(scene, view_id)
+    height, width = prediction.depth.shape
+    return depth_scores(prediction.depth, resample_gt(gt, gt_cam, prediction.camera, (width, height)))
+
+
+def evaluate(
+    scenes: Sequence[str | os.PathLike],
+    methods: Mapping[str, Method],
+    *,
+    progress: Callable[[str], None] | None = None,
+    settings: Mapping[str, Any] | None = None,
+) -> EvaluationTable:
+    """Run every method on every scene and score its depth maps against the ground truth.
+
+    All scenes are loaded and checked before any method runs, so a bad scene fails at once.
+
+    Args:
+        scenes: scene folders (each with ``gt_depths/``).
+        methods: label -> method; every view that has a ground-truth depth map is evaluated.
+        progress: receives one line per view evaluated.
+        settings: recorded in the table (e.g. the number of planes).
+
+    Raises:
+        ConfigError: no method or no scene.
+        SceneError: a scene that cannot be loaded or has no ground truth.
+    """
+    require(bool(methods), ConfigError, "evaluate: no method to evaluate")
+    require(bool(scenes), ConfigError, "evaluate: no scene to evaluate")
+    loaded = [load_scene(s) for s in scenes]
+    wanted = [_views_with_gt(scene) for scene in loaded]
+    table = EvaluationTable([scene.root for scene in loaded], list(methods), settings=dict(settings or {}))
+    for scene, view_ids in zip(loaded, wanted, strict=True):
+        for label, method in methods.items():
+            scores, seconds, seen = DepthScores(), 0.0, []
+            predictions = iter(method(scene, view_ids))
+            while True:
+                started = time.perf_counter()  # the method's own time: image loading and sweeps, not scoring
+                prediction = next(predictions, None)
+                seconds += time.perf_counter() - started
+                if prediction is None:
+                    break
+                view_scores = score_prediction(scene, prediction, label)
+                scores = scores + view_scores
+                seen.append(prediction.view_id)
+                if progress is not None:
+                    progress(
+                        f"{scene.root.name}: {label} view {prediction.view_id}: abs_rel {view_scores.abs_rel:.4f} "
+                        f"({prediction.seconds:.2f} s)"
+                    )
+            require(
+                sorted(seen) == sorted(view_ids),
+                MVSError,
+                f"{label}: on {scene.root} predicted views {sorted(seen)}, expected {sorted(view_ids)}",
+            )
+            table.results.append(SceneResult(scene.root, label, tuple(seen), scores, seconds))
+    return table
