@@ -15,6 +15,7 @@ COMMAND_MODULES = [
     "nr2_cli.commands.reconstruct",
     "nr2_cli.commands.train",
     "nr2_cli.commands.importers",
+    "nr2_cli.commands.client",
     "nr2_cli.commands.evaluate",
     "nr2_cli.commands.fuse",
     "nr2_cli.commands.synth",
