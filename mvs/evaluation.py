@@ -431,6 +431,7 @@ def evaluate(
     *,
     progress: Callable[[str], None] | None = None,
     settings: Mapping[str, Any] | None = None,
+    max_refs: int | None = None,
 ) -> EvaluationTable:
     """Run every method on every scene and score its depth maps against the ground truth.
 
@@ -441,6 +442,7 @@ def evaluate(
         methods: label -> method; every view that has a ground-truth depth map is evaluated.
         progress: receives one line per view evaluated.
         settings: recorded in the table (e.g. the number of planes).
+        max_refs: evaluate only the first ``max_refs`` views with ground truth of each scene (None = all).
 
     Raises:
         ConfigError: no method or no scene.
@@ -448,8 +450,9 @@ def evaluate(
     """
     require(bool(methods), ConfigError, "evaluate: no method to evaluate")
     require(bool(scenes), ConfigError, "evaluate: no scene to evaluate")
+    require(max_refs is None or max_refs >= 1, ConfigError, f"evaluate: max_refs must be >= 1, got {max_refs}")
     loaded = [load_scene(s) for s in scenes]
-    wanted = [_views_with_gt(scene) for scene in loaded]
+    wanted = [_views_with_gt(scene)[:max_refs] for scene in loaded]
     table = EvaluationTable([scene.root for scene in loaded], list(methods), settings=dict(settings or {}))
     for scene, view_ids in zip(loaded, wanted, strict=True):
         for label, method in methods.items():

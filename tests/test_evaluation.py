@@ -293,3 +293,11 @@ def test_cli_missing_scene_is_a_scene_error(tmp_path):
     res = run_cli("--scenes", str(tmp_path / "nowhere"))
     assert isinstance(res.exception, SceneError)
     assert "does not exist" in str(res.exception)
+
+
+def test_max_refs_limits_the_views_per_scene(tmp_path) -> None:
+    scene = write_plane_scene(tmp_path / "plane")
+    table = evaluate([scene], {"ncc": NCCMethod(num_depth=16, max_dim=64)}, max_refs=1)
+    assert table.result(scene, "ncc").views == (0,)
+    with pytest.raises(ConfigError, match="max_refs"):
+        evaluate([scene], {"ncc": NCCMethod(num_depth=16, max_dim=64)}, max_refs=0)

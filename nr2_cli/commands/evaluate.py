@@ -101,6 +101,7 @@ def evaluate_cmd(
     precision: str = typer.Option("auto", help="Network precision: auto, fp32, bf16 or fp16 (CUDA)."),
     json_out: str | None = typer.Option(None, "--json", help="Write the figures as JSON to this file ('-': stdout)."),
     no_ncc: bool = typer.Option(False, "--no-ncc", help="Leave out the plane-sweep NCC baseline."),
+    max_refs: int | None = typer.Option(None, "--max-refs", help="Reference views evaluated per scene (default: all)."),
 ) -> None:
     """Relative depth error and shares within 1/2/5 % per scene and overall, for each method."""
     folders = find_scenes([*scenes, *(scene_dirs or [])]) if (scenes or scene_dirs) else []
@@ -125,9 +126,10 @@ def evaluate_cmd(
         "num_src": num_src,
         "ncc_window": ncc_window,
         "ncc_best_k": ncc_best_k,
+        "max_refs": max_refs,
         "checkpoints": {name: str(path) for name, path in zip(names, checkpoint, strict=True)},
     }
-    table = evaluate(folders, methods, progress=output.info, settings=settings)
+    table = evaluate(folders, methods, progress=output.info, settings=settings, max_refs=max_refs)
     data = table.to_dict()
     if json_out == "-":
         output.emit_json(data)
