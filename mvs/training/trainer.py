@@ -95,6 +95,7 @@ class Trainer:
         self.step = 0
         self.wall_seconds = 0.0
         self.recent: list[StepStats] = []  # the steps since the last log line
+        self.stop_requested = False  # set (e.g. by a signal handler) to stop after the current step
         self.cache = SceneCache(cfg, cache_dir)
         self.val_cache = SceneCache(cfg, cache_dir)
 
@@ -128,7 +129,7 @@ class Trainer:
             "train_config": json.dumps(self.cfg.to_dict()),
             "device": str(self.device),
             "precision": self.precision,
-            "torch": torch.__version__,
+            "torch": str(torch.__version__),
         }
 
     def resume(self) -> bool:
@@ -210,14 +211,20 @@ class Trainer:
             validation_figure(rows[:4], out)
         return figures
 
-    def run(self, max_steps: int | None = None) -> list[StepStats]:
-        """Train up to ``cfg.steps`` (or ``max_steps`` more steps), checkpointing and validating as configured."""
+    def run(self, max_steps: int | None = None, on_step: Callable[[StepStats], None] | None = None) -> list[StepStats]:
+        """Train up to ``cfg.steps`` (or ``max_steps`` more steps), checkpointing and validating as configured.
+
+        The state is saved every ``checkpoint_every`` steps and when the run stops, so an interrupted run
+        loses at most ``checkpoint_every`` steps.
+        """
         cfg = self.cfg
         stats: list[StepStats] = []
         end = cfg.steps if max_steps is None else min(cfg.steps, self.step + max_steps)
-        while self.step < end:
+        while self.step < end and not self.stop_requested:
             s = self.train_step()
             stats.append(s)
+            if on_step is not None:
+                on_step(s)
             self.recent.append(s)
             if s.step % cfg.log_every == 0 or s.step == cfg.steps:
                 recent, self.recent = self.recent, []
@@ -236,6 +243,6 @@ class Trainer:
                 rec = {"step": s.step, "validation": val}
                 self._append_log(rec)
                 self.log(json.dumps(rec))
-            if s.step % cfg.checkpoint_every == 0 or s.step == end:
+            if s.step % cfg.checkpoint_every == 0 or s.step == end or self.stop_requested:
                 self.save_state()
         return stats

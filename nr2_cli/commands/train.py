@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 from pathlib import Path
 
 import typer
@@ -35,6 +36,13 @@ def train_cmd(
         overrides["model_non_local"] = non_local
     cfg = cfg.with_overrides(**overrides)
     trainer = Trainer(cfg, run_dir, cache_dir if cache_dir is not None else run_dir / "cache")
+
+    def request_stop(signum: int, _frame: object) -> None:
+        info(f"signal {signum}: saving the state after this step")
+        trainer.stop_requested = True
+
+    signal.signal(signal.SIGTERM, request_stop)
+    signal.signal(signal.SIGINT, request_stop)
     if not fresh and trainer.resume():
         info(f"resumed {run_dir} at step {trainer.step}")
     with Progress(
@@ -48,11 +56,10 @@ def train_cmd(
             bar.update(task, completed=trainer.step, status=line[:60])
 
         trainer.log = log
-        while trainer.step < cfg.steps:
-            stats = trainer.run(max_steps=1)
-            s = stats[-1]
-            bar.update(task, completed=trainer.step, status=f"loss {s.loss:.3f} acc {s.bin_accuracy:.2f}")
-    info(f"done: {trainer.step} steps; checkpoint {run_dir / 'model.pt'}")
+        trainer.run(on_step=lambda s: bar.update(task, completed=s.step,
+                                                 status=f"loss {s.loss:.3f} acc {s.bin_accuracy:.2f}"))
+    state = "stopped" if trainer.stop_requested else "done"
+    info(f"{state}: {trainer.step} steps; checkpoint {run_dir / 'model.pt'}")
 
 
 def register(app: typer.Typer) -> None:

@@ -1,0 +1,91 @@
+"""Training: resumable to the bit, checkpoints that load, configs that refuse shared seeds."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from mvs.errors import ConfigError
+from mvs.model.checkpoint import load_model
+from mvs.model.config import NR2Config
+from mvs.training.config import EVAL_SEED_OFFSET, TrainConfig
+from mvs.training.trainer import Trainer
+
+TINY = TrainConfig(
+    model=NR2Config(block_size=4),
+    steps=4,
+    size=(32, 24),
+    num_views=3,
+    num_depth=8,
+    scene_views=3,
+    pool_size=3,
+    val_scenes=1,
+    val_every=2,
+    checkpoint_every=2,
+    log_every=1,
+    precision="fp32",
+    device="cpu",
+)
+
+
+def test_resumed_training_equals_uninterrupted_training(tmp_path) -> None:
+    straight = Trainer(TINY, tmp_path / "a", tmp_path / "cache")
+    straight.run()
+    first = Trainer(TINY, tmp_path / "b", tmp_path / "cache")
+    first.run(max_steps=2)
+    second = Trainer(TINY, tmp_path / "b", tmp_path / "cache")
+    assert second.resume() and second.step == 2
+    second.run()
+    assert second.step == 4
+    for (name, a), b in zip(straight.model.state_dict().items(), second.model.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+    log = [json.loads(line) for line in (tmp_path / "b" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log if "loss" in r] == [1, 2, 3, 4]
+    assert any("validation" in r for r in log)
+    assert (tmp_path / "b" / "val" / "step_000004.png").is_file()
+
+
+def test_trainer_checkpoint_loads_with_weights_only(tmp_path) -> None:
+    trainer = Trainer(TINY, tmp_path / "run", tmp_path / "cache")
+    trainer.run(max_steps=1)
+    model, meta = load_model(tmp_path / "run" / "model.pt", expected=TINY.model)
+    assert meta["trained_steps"] == 1
+    assert TrainConfig.from_dict(json.loads(meta["train_config"])) == TINY
+
+
+def test_resume_refuses_a_different_recipe(tmp_path) -> None:
+    Trainer(TINY, tmp_path / "run", tmp_path / "cache").run(max_steps=1)
+    other = Trainer(TINY.with_overrides(lr=5e-4), tmp_path / "run", tmp_path / "cache")
+    with pytest.raises(ConfigError, match="lr"):
+        other.resume()
+    longer = Trainer(TINY.with_overrides(steps=10), tmp_path / "run", tmp_path / "cache")
+    assert longer.resume() and longer.step == 1
+
+
+def test_stop_request_saves_the_state(tmp_path) -> None:
+    trainer = Trainer(TINY.with_overrides(checkpoint_every=100), tmp_path / "run", tmp_path / "cache")
+    trainer.run(on_step=lambda s: setattr(trainer, "stop_requested", True))
+    assert trainer.step == 1
+    again = Trainer(TINY, tmp_path / "run", tmp_path / "cache")
+    assert again.resume() and again.step == 1
+
+
+def test_training_and_evaluation_seeds_never_meet() -> None:
+    with pytest.raises(ConfigError, match="val_seed"):
+        TrainConfig(val_seed=5)
+    with pytest.raises(ConfigError, match="below"):
+        TrainConfig(train_seed=EVAL_SEED_OFFSET - 10, pool_size=100)
+    with pytest.raises(ConfigError, match="unknown"):
+        TrainConfig.from_dict({"stepz": 3})
+
+
+def test_config_files_in_the_repository_parse() -> None:
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent / "configs"
+    full = TrainConfig.from_file(root / "train_full.toml")
+    base = TrainConfig.from_file(root / "train_baseline.toml")
+    assert full.model.non_local and not base.model.non_local
+    assert full.with_overrides(model_non_local=False) == base
