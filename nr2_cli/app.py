@@ -1,26 +1,34 @@
-"""The ``nr2`` entry point. Each command family lives in ``nr2_cli.commands.<name>``."""
+"""The ``nr2`` entry point. Each command family lives in ``nr2_cli.commands.<name>``.
+
+Command modules are imported only when needed: ``nr2 status`` does not pay for importing torch.
+``COMMANDS`` maps each module to the top-level command names it registers.
+"""
 
 from __future__ import annotations
 
 import importlib
 import sys
+from collections.abc import Sequence
 
+import click
 import typer
+from rich.markup import escape
+from typer._click.exceptions import ClickException as TyperClickException
 
 from nr2_cli.errors import classify
 from nr2_cli.output import info
 
-# Command modules, each defining register(app: typer.Typer). Add new families here.
-COMMAND_MODULES = [
-    "nr2_cli.commands.reconstruct",
-    "nr2_cli.commands.train",
-    "nr2_cli.commands.importers",
-    "nr2_cli.commands.client",
-    "nr2_cli.commands.evaluate",
-    "nr2_cli.commands.fuse",
-    "nr2_cli.commands.synth",
-    "nr2_cli.commands.serve",
-]
+# Command modules, each defining register(app: typer.Typer), with the command names they add.
+COMMANDS: dict[str, tuple[str, ...]] = {
+    "nr2_cli.commands.reconstruct": ("reconstruct",),
+    "nr2_cli.commands.fuse": ("fuse",),
+    "nr2_cli.commands.synth": ("synth",),
+    "nr2_cli.commands.train": ("train",),
+    "nr2_cli.commands.evaluate": ("evaluate",),
+    "nr2_cli.commands.importers": ("import",),
+    "nr2_cli.commands.serve": ("serve", "worker", "keys"),
+    "nr2_cli.commands.client": ("submit", "status", "wait", "download", "cancel", "list"),
+}
 
 app = typer.Typer(
     name="nr2",
@@ -31,6 +39,7 @@ app = typer.Typer(
 )
 
 _state = {"debug": False}
+_registered: set[str] = set()
 
 
 @app.callback()
@@ -38,39 +47,43 @@ def _root(debug: bool = typer.Option(False, "--debug", help="Show tracebacks on 
     _state["debug"] = debug
 
 
-def build_app() -> typer.Typer:
-    """Register every command module on the app (idempotent)."""
-    if not getattr(app, "_nr2_registered", False):
-        for name in COMMAND_MODULES:
+def build_app(command: str | None = None) -> typer.Typer:
+    """Register the command modules on the app: only the one providing ``command`` if it is known, else all."""
+    modules = [m for m, names in COMMANDS.items() if command in names] or list(COMMANDS)
+    for name in modules:
+        if name not in _registered:
             importlib.import_module(name).register(app)
-        app._nr2_registered = True  # type: ignore[attr-defined]
+            _registered.add(name)
     return app
+
+
+def invoked_command(argv: Sequence[str]) -> str | None:
+    """The first argument that is not an option (the sub-command), if any."""
+    return next((a for a in argv if not a.startswith("-")), None)
 
 
 def main() -> None:
     """Console entry point: run the app, mapping known errors to one line and an exit code."""
-    build_app()
+    build_app(invoked_command(sys.argv[1:]))
     try:
         app(standalone_mode=False)
     except SystemExit:
         raise
-    except typer.Exit as exc:
+    except (typer.Exit, click.exceptions.Exit) as exc:
+        sys.exit(exc.exit_code)
+    except (typer.Abort, click.exceptions.Abort):
+        info("aborted")
+        sys.exit(130)
+    except (TyperClickException, click.ClickException) as exc:  # typer 0.29 carries its own copy of click
+        exc.show()
         sys.exit(exc.exit_code)
     except Exception as exc:  # noqa: BLE001 - the one place that turns errors into exit codes
-        import click
-
-        if isinstance(exc, click.exceptions.Abort):
-            info("aborted")
-            sys.exit(130)
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            sys.exit(exc.exit_code)
         known = classify(exc)
-        if _state["debug"] or known is None:
-            if known is None and not _state["debug"]:
-                info(f"error: {type(exc).__name__}: {exc} (run with --debug for a traceback)")
-                sys.exit(1)
+        if _state["debug"]:
             raise
+        if known is None:
+            info(f"error: {type(exc).__name__}: {escape(str(exc))} (run with --debug for a traceback)")
+            sys.exit(1)
         code, label = known
-        info(f"error ({label}): {exc}")
+        info(f"error ({label}): {escape(str(exc))}")
         sys.exit(code)

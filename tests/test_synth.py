@@ -25,7 +25,7 @@ from mvs.synth.render import Light, LightRig, Renderer, Sky, World
 from mvs.synth.sensor import SensorView, expose
 from mvs.synth.shapes import GeometryBuilder, box, cylinder, displaced, prism, quad, torus, uv_sphere
 from mvs.synth.textures import PATTERNS, albedo, linear_to_srgb, random_material
-from nr2_cli.app import COMMAND_MODULES, build_app
+from nr2_cli.app import COMMANDS, build_app
 
 torch.set_num_threads(1)
 
@@ -374,7 +374,7 @@ def test_point_light_casts_a_shadow():
 
 
 def test_cli_synth(tmp_path):
-    assert "nr2_cli.commands.synth" in COMMAND_MODULES
+    assert "nr2_cli.commands.synth" in COMMANDS
     out = tmp_path / "scene"
     res = CliRunner().invoke(build_app(), ["synth", str(out), "--seed", "3", "--kind", "indoor", "--views", "3",
                                            "--size", "48x40", "--json"])

@@ -1,0 +1,222 @@
+"""Jobs: parameters (validated at creation, then frozen), status, progress, files and logs."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from enum import StrEnum
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+
+class JobStatus(StrEnum):
+    """Where a job is in its life. Transitions (``service.store.jobs.TRANSITIONS``)::
+
+    uploading -> queued -> running -> succeeded | failed | canceled
+    uploading -> canceled | failed (abandoned upload)
+    queued    -> canceled | failed (attempts exhausted)
+    """
+
+    uploading = "uploading"
+    queued = "queued"
+    running = "running"
+    succeeded = "succeeded"
+    failed = "failed"
+    canceled = "canceled"
+
+    @property
+    def terminal(self) -> bool:
+        """True for succeeded, failed and canceled: nothing changes after."""
+        return self in (JobStatus.succeeded, JobStatus.failed, JobStatus.canceled)
+
+
+class JobStage(StrEnum):
+    """What a job is doing; each stage owns a fixed range of the percent (see ``STAGE_PERCENT``)."""
+
+    upload = "upload"
+    queued = "queued"
+    prepare = "prepare"
+    depth = "depth"
+    fusion = "fusion"
+    metrics = "metrics"
+    store = "store"
+    done = "done"
+
+
+STAGE_PERCENT: dict[JobStage, tuple[float, float]] = {
+    JobStage.upload: (0.0, 0.0),
+    JobStage.queued: (0.0, 0.0),
+    JobStage.prepare: (0.0, 2.0),
+    JobStage.depth: (2.0, 85.0),
+    JobStage.fusion: (85.0, 95.0),
+    JobStage.metrics: (95.0, 98.0),
+    JobStage.store: (98.0, 100.0),
+    JobStage.done: (100.0, 100.0),
+}
+"""Percent range of each stage: progress is ``lo + (hi - lo) * fraction`` and never goes down."""
+
+
+FusionMode = Literal["nr2", "d2hc", "fixed"]
+"""``nr2``: the paper's dynamic fusion, whose confidence threshold depends on the number of
+consistent views; ``d2hc``: dynamic consistency with D2HC-RMVSNet's fixed confidence threshold;
+``fixed``: one fixed consistency test (the classic MVSNet fusion)."""
+
+Precision = Literal["auto", "fp32", "fp16", "bf16"]
+
+
+class JobParams(BaseModel):
+    """Parameters of one reconstruction, validated when the job is created and frozen after.
+
+    Unknown fields are refused, so a typo is an error rather than a silently ignored option.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    num_depth: int = Field(256, ge=8, le=1024, description="Depth planes per reference view.")
+    max_dim: int = Field(
+        640, ge=64, le=4096, description="Longest image side after downscaling (never upscaled), pixels."
+    )
+    views: list[int] | None = Field(
+        None,
+        min_length=2,
+        max_length=10000,
+        description="Ids of the views to reconstruct (at least 2); null for every view of the scene.",
+    )
+    num_src: int = Field(4, ge=1, le=10, description="Source views per reference view.")
+    fusion: FusionMode = Field("nr2", description="Fusion of the depth maps into one point cloud.")
+    precision: Precision = Field("auto", description="Arithmetic of the network on the worker's device.")
+
+    @field_validator("views")
+    @classmethod
+    def _views_unique_non_negative(cls, views: list[int] | None) -> list[int] | None:
+        if views is None:
+            return None
+        negative = [v for v in views if v < 0]
+        if negative:
+            raise ValueError(f"view ids must be >= 0, got {negative}")
+        duplicated = sorted({v for v in views if views.count(v) > 1})
+        if duplicated:
+            raise ValueError(f"view ids must be unique, got {duplicated} more than once")
+        return sorted(views)
+
+
+class JobTimings(BaseModel):
+    """Measured durations in seconds; null until the stage has run."""
+
+    upload_seconds: float | None = Field(None, description="Creation to commit.")
+    queued_seconds: float | None = Field(None, description="Commit to the first start on a worker.")
+    prepare_seconds: float | None = None
+    depth_seconds: float | None = Field(None, description="Depth stage of the last attempt.")
+    fusion_seconds: float | None = None
+    metrics_seconds: float | None = None
+    store_seconds: float | None = None
+    total_seconds: float | None = Field(None, description="Creation to the end.")
+    mean_view_seconds: float | None = Field(None, description="Mean measured time of one view.")
+
+
+class JobInput(BaseModel):
+    """What was uploaded."""
+
+    files: int = 0
+    bytes: int = 0
+    views: int | None = Field(None, description="Views of the scene, known after commit.")
+
+
+class Job(BaseModel):
+    """A job as the API reports it."""
+
+    id: str
+    status: JobStatus
+    stage: JobStage
+    params: JobParams
+    views_total: int = Field(0, description="Views to reconstruct (after the views filter).")
+    views_done: int = 0
+    percent: float = Field(0.0, ge=0.0, le=100.0, description="Never decreases.")
+    eta_seconds: float | None = Field(
+        None, description="Estimated seconds to the end, from the measured view times; null when unknown."
+    )
+    error: str | None = Field(None, description="A user-readable reason when the job failed.")
+    cancel_requested: bool = False
+    attempts: int = Field(0, description="Times a worker started the job.")
+    input: JobInput = Field(default_factory=JobInput)
+    timings: JobTimings = Field(default_factory=JobTimings)
+    created_at: datetime
+    updated_at: datetime
+    committed_at: datetime | None = None
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+    expires_at: datetime | None = Field(None, description="When the job and its files will be deleted.")
+
+
+class JobPage(BaseModel):
+    """One page of the caller's jobs, newest first."""
+
+    items: list[Job]
+    total: int = Field(description="Jobs matching the filter.")
+    limit: int
+    offset: int
+
+
+class JobCreate(BaseModel):
+    """Body of ``POST /jobs`` as JSON: a job whose files are uploaded one by one afterwards."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    params: JobParams = Field(default_factory=JobParams)
+
+
+class UploadedFile(BaseModel):
+    """A file of a job's input scene."""
+
+    path: str = Field(description="Path inside the scene, e.g. images/00000000.jpg.")
+    size: int
+    sha256: str
+
+
+class Artifact(BaseModel):
+    """A stored result file with its checksum."""
+
+    name: str = Field(description="Name inside the job's results, e.g. depths/00000000.pfm.")
+    kind: Literal["depth", "confidence", "camera", "preview", "pointcloud", "metrics", "other"]
+    view_id: int | None = None
+    size: int
+    sha256: str
+
+
+class ArtifactList(BaseModel):
+    items: list[Artifact]
+
+
+class LogLine(BaseModel):
+    seq: int = Field(description="0-based line number within the job's log.")
+    time: datetime
+    level: Literal["debug", "info", "warning", "error"]
+    message: str
+
+
+class LogPage(BaseModel):
+    """Log lines from ``since`` on; pass ``next`` as ``since`` to continue."""
+
+    lines: list[LogLine]
+    next: int
+
+
+DepthFormat = Literal["pfm", "npy", "png"]
+
+
+class UploadLimits(BaseModel):
+    """What one job may upload."""
+
+    max_upload_bytes: int = Field(description="Bytes of the whole scene (also of an archive once extracted).")
+    max_file_bytes: int = Field(description="Bytes of one file.")
+    max_files: int
+    max_views: int
+
+
+class JobOptions(BaseModel):
+    """What a job accepts: the parameter defaults, their JSON schema and the upload limits."""
+
+    defaults: JobParams
+    params_schema: dict[str, Any]
+    limits: UploadLimits
+    queue: Literal["inprocess", "celery", "fake"]

@@ -1,0 +1,26 @@
+# The nr2 API (CPU). Build from the repository root:
+#   docker build -f docker/api.Dockerfile -t nr2-api .
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+# libgomp1: torch's OpenMP; libusb, libgl1, libglib2.0-0: open3d's shared libraries.
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libgomp1 libusb-1.0-0 libgl1 libglib2.0-0 curl \
+    && rm -rf /var/lib/apt/lists/*
+RUN useradd --create-home --uid 10001 nr2
+WORKDIR /opt/nr2
+# The pinned CPU build of torch first (the default index would pull a multi-GB CUDA build).
+RUN pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
+COPY pyproject.toml README.md* ./
+COPY mvs ./mvs
+COPY api_schemas ./api_schemas
+COPY service ./service
+COPY worker ./worker
+COPY nr2_cli ./nr2_cli
+RUN pip install . && mkdir -p /var/lib/nr2 && chown nr2 /var/lib/nr2
+USER nr2
+ENV NR2_DATA_DIR=/var/lib/nr2 NR2_HOST=0.0.0.0 NR2_PORT=8000
+EXPOSE 8000
+HEALTHCHECK --interval=10s --timeout=5s --start-period=20s --retries=5 \
+    CMD curl -fsS http://127.0.0.1:8000/readyz || exit 1
+CMD ["nr2", "serve"]

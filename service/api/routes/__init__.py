@@ -1,0 +1,1 @@
+"""Routers: parse, call a domain function (``service.jobs``) or a store, return a response model."""

@@ -1,0 +1,75 @@
+"""Liveness, readiness (database, storage, broker), Prometheus metrics and the parameter schema."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Request, Response
+from fastapi.responses import JSONResponse
+from prometheus_client import CONTENT_TYPE_LATEST
+
+import mvs
+from api_schemas.health import Check, Health, Readiness
+from api_schemas.jobs import JobOptions, JobParams
+from api_schemas.jobs import UploadLimits as UploadLimitsOut
+from service.api.deps import ServicesDep, get_metrics_owner
+from service.api.problems import PROBLEM_RESPONSES
+
+router = APIRouter(tags=["system"])
+
+
+@router.get("/healthz", response_model=Health, summary="The process is alive (no dependency checked)")
+def healthz() -> Health:
+    return Health(version=mvs.__version__)
+
+
+@router.get(
+    "/readyz",
+    response_model=Readiness,
+    summary="Database, object storage and queue answer",
+    responses={503: {"model": Readiness, "description": "A dependency does not answer."}},
+)
+def readyz(services: ServicesDep) -> Response:
+    checks: dict[str, Check] = {}
+    for name, probe in (
+        ("database", services.db.ping),
+        ("storage", services.storage.ping),
+        ("queue", services.queue.ping),
+    ):
+        try:
+            probe()
+            checks[name] = Check(ok=True, detail="ok")
+        except Exception as exc:  # a readiness probe reports any failure, it does not raise
+            checks[name] = Check(ok=False, detail=f"{type(exc).__name__}: {exc}")
+    ready = all(c.ok for c in checks.values())
+    body = Readiness(status="ready" if ready else "not ready", checks=checks)
+    return JSONResponse(body.model_dump(), status_code=200 if ready else 503)
+
+
+@router.get(
+    "/metrics",
+    summary="Prometheus metrics (jobs by status, queue length, view seconds, HTTP latency)",
+    response_class=Response,
+    responses={
+        200: {"content": {CONTENT_TYPE_LATEST: {}}, "description": "Prometheus text format."},
+        401: PROBLEM_RESPONSES[401],
+    },
+)
+def metrics(request: Request, _: Annotated[None, Depends(get_metrics_owner)]) -> Response:
+    return Response(request.app.state.metrics.render(), media_type=CONTENT_TYPE_LATEST)
+
+
+@router.get("/options", response_model=JobOptions, summary="Job parameters (defaults, schema) and upload limits")
+def options(services: ServicesDep) -> JobOptions:
+    s = services.settings
+    return JobOptions(
+        defaults=JobParams(),
+        params_schema=JobParams.model_json_schema(),
+        limits=UploadLimitsOut(
+            max_upload_bytes=s.max_upload_bytes,
+            max_file_bytes=s.max_file_bytes,
+            max_files=s.max_files,
+            max_views=s.max_views,
+        ),
+        queue=services.queue.kind,
+    )

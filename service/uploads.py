@@ -1,0 +1,470 @@
+"""Receiving scenes: the names a scene may contain, safe archive extraction, and streaming request
+bodies to disk with every limit checked while the bytes arrive.
+
+Nothing is ever written outside the destination folder of one job: a name is accepted only when it
+is relative, has no ``..``, ``.`` or empty parts, no backslash and no control character, and
+matches one of the scene's file patterns; links and special files in archives are refused; the
+bytes actually decompressed are counted against the limits (an archive's declared sizes are not
+trusted).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import stat
+import tarfile
+import zipfile
+import zlib
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO
+
+from python_multipart.exceptions import FormParserError
+from python_multipart.multipart import MultipartParser, parse_options_header
+
+from service.errors import InvalidRequest, InvalidUpload, PayloadTooLarge
+from service.settings import Settings
+from service.store.jobstore import FileEntry
+
+CHUNK = 1024 * 1024
+MAX_NAME_LENGTH = 255
+MAX_PARAMS_BYTES = 64 * 1024
+
+SCENE_PATTERNS: list[tuple[re.Pattern[str], str]] = [
+    (re.compile(r"^images/\d{8}\.(jpg|jpeg|png)$", re.IGNORECASE), "images/{id:08d}.jpg|jpeg|png"),
+    (re.compile(r"^cams/\d{8}_cam\.txt$"), "cams/{id:08d}_cam.txt"),
+    (re.compile(r"^pair\.txt$"), "pair.txt"),
+    (re.compile(r"^gt_depths/\d{8}\.pfm$"), "gt_depths/{id:08d}.pfm"),
+    (re.compile(r"^gt_points\.ply$"), "gt_points.ply"),
+]
+"""The files a scene may hold (the MVSNet layout of ``mvs.scene``)."""
+
+ALLOWED_NAMES = ", ".join(label for _, label in SCENE_PATTERNS)
+
+ARCHIVE_JUNK = re.compile(r"(^|/)(__MACOSX/.*|\.DS_Store|Thumbs\.db|desktop\.ini|\._[^/]*)$")
+"""Files archivers add on their own; skipped in archives (never stored)."""
+
+MAGIC_HEAD = bytes(8)
+"""Enough leading bytes to recognise every format of MAGIC."""
+
+MAGIC: list[tuple[re.Pattern[str], tuple[bytes, ...], str]] = [
+    (re.compile(r"\.(jpg|jpeg)$", re.IGNORECASE), (b"\xff\xd8\xff",), "a JPEG image"),
+    (re.compile(r"\.png$", re.IGNORECASE), (b"\x89PNG\r\n\x1a\n",), "a PNG image"),
+    (re.compile(r"\.pfm$"), (b"Pf", b"PF"), "a PFM depth map"),
+    (re.compile(r"\.ply$"), (b"ply",), "a PLY point cloud"),
+]
+
+
+@dataclass(frozen=True)
+class UploadLimits:
+    max_upload_bytes: int
+    max_file_bytes: int
+    max_files: int
+
+    @classmethod
+    def from_settings(cls, settings: Settings) -> UploadLimits:
+        return cls(settings.max_upload_bytes, settings.max_file_bytes, settings.max_files)
+
+
+def safe_relative_path(name: str, where: str = "") -> str:
+    """``name`` as a clean relative path, or an error naming it.
+
+    Raises:
+        InvalidUpload: empty or too long, control characters, backslashes, absolute (``/x``,
+            ``C:``), ``..``, ``.`` or empty components.
+    """
+    label = f"{where}{name!r}"
+    if not name or len(name) > MAX_NAME_LENGTH:
+        raise InvalidUpload(f"{label}: a file name must have 1 to {MAX_NAME_LENGTH} characters")
+    if any(ord(c) < 32 or ord(c) == 127 for c in name):
+        raise InvalidUpload(f"{label}: control characters are not allowed in file names")
+    if "\\" in name:
+        raise InvalidUpload(f"{label}: backslashes are not allowed in file names (use '/' between folders)")
+    if name.startswith("/") or re.match(r"^[A-Za-z]:", name):
+        raise InvalidUpload(f"{label}: absolute paths are not allowed; names must be relative to the scene")
+    trimmed = name[2:] if name.startswith("./") else name
+    parts = trimmed.split("/")
+    if ".." in parts:
+        raise InvalidUpload(f"{label}: '..' is not allowed in file names (it would leave the scene folder)")
+    if any(p in ("", ".") for p in parts):
+        raise InvalidUpload(f"{label}: empty or '.' path components are not allowed")
+    return "/".join(parts)
+
+
+def check_scene_path(name: str, where: str = "") -> str:
+    """The normalised scene path for ``name``, or an error naming it.
+
+    Raises:
+        InvalidUpload: unsafe (see :func:`safe_relative_path`) or not a file of a scene.
+    """
+    path = safe_relative_path(name, where)
+    if not any(pattern.match(path) for pattern, _ in SCENE_PATTERNS):
+        raise InvalidUpload(f"{where}{name!r}: not a file of an MVSNet scene (expected {ALLOWED_NAMES})")
+    return path
+
+
+def check_magic(path: str, head: bytes, where: str = "") -> None:
+    """Refuse a file whose first bytes do not match its extension (a text file named .jpg).
+
+    Raises:
+        InvalidUpload: naming the file and what it should have been.
+    """
+    for pattern, magics, what in MAGIC:
+        if pattern.search(path):
+            if not any(head.startswith(m) for m in magics):
+                shown = head[:8].hex(" ") if head else "nothing (empty file)"
+                raise InvalidUpload(f"{where}{path}: not {what} (it starts with {shown})")
+            return
+
+
+def _safe_target(dest: Path, path: str) -> Path:
+    target = (dest / path).resolve()
+    if not target.is_relative_to(dest.resolve()):
+        raise InvalidUpload(f"{path!r}: resolves outside the scene folder")
+    return target
+
+
+class _Counter:
+    """Counts written bytes against the per-file and total limits."""
+
+    def __init__(self, limits: UploadLimits, already: int = 0) -> None:
+        self.limits = limits
+        self.total = already
+
+    def add(self, path: str, file_bytes: int, chunk: int, where: str) -> None:
+        self.total += chunk
+        if file_bytes > self.limits.max_file_bytes:
+            raise PayloadTooLarge(
+                f"{where}{path}: expands past {self.limits.max_file_bytes} bytes, the limit for one file"
+            )
+        if self.total > self.limits.max_upload_bytes:
+            raise PayloadTooLarge(
+                f"{where}{path}: the scene expands past {self.limits.max_upload_bytes} bytes, the limit per job"
+            )
+
+
+def _write_member(source: BinaryIO, dest: Path, path: str, counter: _Counter, where: str) -> FileEntry:
+    with source:
+        return _copy_member(source, dest, path, counter, where)
+
+
+def _copy_member(source: BinaryIO, dest: Path, path: str, counter: _Counter, where: str) -> FileEntry:
+    target = _safe_target(dest, path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    digest = hashlib.sha256()
+    size = 0
+    # O_EXCL: a second member with the same name is an error, never an overwrite.
+    fd = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o644)
+    with os.fdopen(fd, "wb") as out:
+        first = True
+        while chunk := source.read(CHUNK):
+            if first:
+                check_magic(path, chunk, where)
+                first = False
+            size += len(chunk)
+            counter.add(path, size, len(chunk), where)
+            digest.update(chunk)
+            out.write(chunk)
+        if first:
+            check_magic(path, b"", where)
+    return FileEntry(path=path, size=size, sha256=digest.hexdigest())
+
+
+@dataclass(frozen=True)
+class _Member:
+    """A regular file of an archive: its name as stored and its declared size."""
+
+    name: str
+    declared_size: int
+
+
+def _common_root(names: list[str]) -> str | None:
+    """The single top-level folder every name is inside, when the scene is not at the top level."""
+    firsts = {n.split("/", 1)[0] for n in names}
+    if len(firsts) != 1 or any("/" not in n for n in names):
+        return None
+    root = firsts.pop()
+    return None if root in ("images", "cams", "gt_depths") else root
+
+
+def _zip_members(archive: zipfile.ZipFile, limits: UploadLimits, where: str) -> list[_Member]:
+    members = []
+    for info in archive.infolist():
+        if len(members) > limits.max_files:
+            break
+        mode = (info.external_attr >> 16) & 0o170000
+        if mode == stat.S_IFLNK:
+            raise InvalidUpload(f"{where}{info.filename!r}: symbolic links are not allowed in a scene archive")
+        if info.is_dir() or ARCHIVE_JUNK.search(info.filename):
+            continue
+        if mode not in (0, stat.S_IFREG):
+            raise InvalidUpload(f"{where}{info.filename!r}: only regular files are allowed in a scene archive")
+        if info.flag_bits & 0x1:
+            raise InvalidUpload(f"{where}{info.filename!r}: encrypted archive members are not supported")
+        members.append(_Member(info.filename, info.file_size))
+    return members
+
+
+def _tar_members(archive: tarfile.TarFile, limits: UploadLimits, where: str) -> list[_Member]:
+    """The regular members, refusing sizes over the limits before their data is read (a tar's sizes
+    are the true lengths of its data, so a compressed tar bomb stops here)."""
+    members = []
+    total = 0
+    for info in archive:
+        total += info.size
+        if info.size > limits.max_file_bytes:
+            raise PayloadTooLarge(
+                f"{where}{info.name!r}: {info.size} bytes, above the limit of {limits.max_file_bytes} bytes "
+                "for one file"
+            )
+        if total > limits.max_upload_bytes:
+            raise PayloadTooLarge(
+                f"{where}{info.name!r}: the archive expands past {limits.max_upload_bytes} bytes, the limit per job"
+            )
+        if len(members) > limits.max_files:
+            break
+        if info.issym() or info.islnk():
+            raise InvalidUpload(f"{where}{info.name!r}: links are not allowed in a scene archive")
+        if info.isdir() or ARCHIVE_JUNK.search(info.name):
+            continue
+        if not info.isreg():
+            raise InvalidUpload(f"{where}{info.name!r}: only regular files are allowed in a scene archive")
+        members.append(_Member(info.name, info.size))
+    return members
+
+
+def extract_archive(archive_path: Path, dest: Path, limits: UploadLimits) -> list[FileEntry]:
+    """Extract a zip or tar (plain, gz, bz2, xz) scene archive into ``dest``.
+
+    A scene inside one top-level folder (``scan1/images/...``) is moved up to ``dest``. Every name
+    is checked before any byte is written; then the members are extracted in one pass (a tar is
+    read as a stream twice: for its names, then for its data, never seeking back).
+
+    Returns:
+        The extracted files with their sizes and SHA-256, in archive order.
+
+    Raises:
+        InvalidUpload: not an archive, corrupt, unsafe or unexpected names, links, duplicates,
+            too many files, a file whose content does not match its extension.
+        PayloadTooLarge: the bytes decompressed so far pass a limit (checked while extracting).
+    """
+    where = "archive member "
+    dest.mkdir(parents=True, exist_ok=True)
+    corrupt = (zipfile.BadZipFile, tarfile.TarError, zlib.error, EOFError, OSError, ValueError, NotImplementedError)
+    kind = "zip" if zipfile.is_zipfile(archive_path) else "tar"
+    try:
+        if kind == "zip":
+            with zipfile.ZipFile(archive_path) as archive:
+                plan = _plan(_zip_members(archive, limits, where), limits, where)
+                counter = _Counter(limits)
+                return [_write_member(archive.open(name), dest, path, counter, where) for name, path in plan]
+        try:
+            stream = tarfile.open(archive_path, "r|*")
+        except tarfile.ReadError:
+            raise InvalidUpload("the uploaded scene is not a zip or tar archive (or the archive is corrupt)") from None
+        with stream:
+            plan = _plan(_tar_members(stream, limits, where), limits, where)
+        wanted = dict(plan)
+        counter = _Counter(limits)
+        entries = []
+        with tarfile.open(archive_path, "r|*") as archive:
+            for info in archive:
+                if info.isreg() and info.name in wanted:
+                    source = archive.extractfile(info)
+                    assert source is not None
+                    entries.append(_write_member(source, dest, wanted.pop(info.name), counter, where))
+        if wanted:
+            raise InvalidUpload(f"the tar archive changed between two reads ({len(wanted)} members missing)")
+        return entries
+    except corrupt as exc:
+        raise InvalidUpload(f"the {kind} archive is corrupt: {exc}") from exc
+
+
+def _plan(members: list[_Member], limits: UploadLimits, where: str) -> list[tuple[str, str]]:
+    """(name in the archive, path in the scene) of each member, after every check on names."""
+    if len(members) > limits.max_files:
+        raise InvalidUpload(f"the archive holds more than {limits.max_files} files, the limit per job")
+    if not members:
+        raise InvalidUpload("the archive holds no files")
+    names = [safe_relative_path(m.name, where) for m in members]
+    root = _common_root(names)
+    seen: set[str] = set()
+    plan = []
+    for member, name in zip(members, names, strict=True):
+        path = check_scene_path(name[len(root) + 1 :] if root else name, where)
+        if path in seen:
+            raise InvalidUpload(f"{where}{path!r} appears twice in the archive")
+        seen.add(path)
+        if member.declared_size > limits.max_file_bytes:
+            raise PayloadTooLarge(
+                f"{where}{path}: {member.declared_size} bytes, above the limit of "
+                f"{limits.max_file_bytes} bytes for one file"
+            )
+        plan.append((member.name, path))
+    return plan
+
+
+@dataclass
+class ReceivedForm:
+    """The fields of a ``POST /jobs`` multipart body."""
+
+    params: str | None = None
+    archive: Path | None = None
+    archive_size: int = 0
+    archive_sha256: str | None = None
+    filename: str | None = None
+
+
+async def receive_form(
+    content_type: str, stream: AsyncIterator[bytes], archive_path: Path, max_archive_bytes: int
+) -> ReceivedForm:
+    """Parse a multipart body as it arrives: the ``params`` field (JSON text) and the ``scene``
+    file (streamed to ``archive_path``, hashed and counted on the way).
+
+    Raises:
+        InvalidRequest: not multipart, malformed, or an unexpected field.
+        PayloadTooLarge: the archive passes ``max_archive_bytes``.
+    """
+    mime, options = parse_options_header(content_type)
+    if mime != b"multipart/form-data" or b"boundary" not in options:
+        raise InvalidRequest(f"expected a multipart/form-data body with a boundary, got content type {content_type!r}")
+    form = ReceivedForm()
+    state: dict[str, object] = {"headers": {}, "field": None, "name": b"", "value": b""}
+    params = bytearray()
+    digest = hashlib.sha256()
+    out: BinaryIO | None = None
+
+    def on_header_field(data: bytes, start: int, end: int) -> None:
+        state["name"] = bytes(state["name"]) + data[start:end]  # type: ignore[arg-type]
+
+    def on_header_value(data: bytes, start: int, end: int) -> None:
+        state["value"] = bytes(state["value"]) + data[start:end]  # type: ignore[arg-type]
+
+    def on_header_end() -> None:
+        headers = state["headers"]
+        headers[bytes(state["name"]).lower()] = bytes(state["value"])  # type: ignore[index, arg-type]
+        state["name"], state["value"] = b"", b""
+
+    def on_headers_finished() -> None:
+        nonlocal out
+        headers: dict[bytes, bytes] = state["headers"]  # type: ignore[assignment]
+        _, disposition = parse_options_header(headers.get(b"content-disposition", b""))
+        name = disposition.get(b"name", b"").decode("utf-8", "replace")
+        if name == "params":
+            if form.params is not None:
+                raise InvalidRequest("the form field 'params' appears twice")
+        elif name == "scene":
+            if form.archive is not None:
+                raise InvalidRequest("the form field 'scene' appears twice; send one archive per job")
+            form.archive = archive_path
+            form.filename = disposition.get(b"filename", b"").decode("utf-8", "replace") or None
+            archive_path.parent.mkdir(parents=True, exist_ok=True)
+            out = open(archive_path, "wb")  # noqa: SIM115 - closed in on_part_end or below
+        else:
+            raise InvalidRequest(
+                f"unexpected form field {name!r}: a job takes 'scene' (the archive) and 'params' (JSON)"
+            )
+        state["field"] = name
+
+    def on_part_data(data: bytes, start: int, end: int) -> None:
+        chunk = data[start:end]
+        if state["field"] == "params":
+            params.extend(chunk)
+            if len(params) > MAX_PARAMS_BYTES:
+                raise InvalidRequest(f"the 'params' field is longer than {MAX_PARAMS_BYTES} bytes")
+        else:
+            form.archive_size += len(chunk)
+            if form.archive_size > max_archive_bytes:
+                raise PayloadTooLarge(
+                    f"the scene archive is larger than {max_archive_bytes} bytes, the limit per job; "
+                    "upload large scenes file by file (PUT /jobs/{id}/files/{path})"
+                )
+            digest.update(chunk)
+            assert out is not None
+            out.write(chunk)
+
+    def on_part_end() -> None:
+        nonlocal out
+        if state["field"] == "params":
+            try:
+                form.params = params.decode("utf-8")
+            except UnicodeDecodeError as exc:
+                raise InvalidRequest(f"the 'params' field is not UTF-8 text ({exc})") from None
+        elif out is not None:
+            out.close()
+            out = None
+        state["headers"], state["field"] = {}, None
+
+    parser = MultipartParser(
+        options[b"boundary"],
+        {
+            "on_header_field": on_header_field,
+            "on_header_value": on_header_value,
+            "on_header_end": on_header_end,
+            "on_headers_finished": on_headers_finished,
+            "on_part_data": on_part_data,
+            "on_part_end": on_part_end,
+        },
+    )
+    try:
+        async for chunk in stream:
+            parser.write(chunk)
+        parser.finalize()
+    except FormParserError as exc:
+        raise InvalidRequest(f"malformed multipart body: {exc}") from None
+    finally:
+        if out is not None:
+            out.close()
+    if form.archive is not None:
+        form.archive_sha256 = digest.hexdigest()
+    return form
+
+
+def parse_params_json(text: str | None) -> dict[str, object]:
+    """The JSON object of a ``params`` form field ({} when absent).
+
+    Raises:
+        InvalidRequest: not JSON, or not an object.
+    """
+    if text is None or not text.strip():
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InvalidRequest(
+            f"the 'params' field is not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}"
+        ) from None
+    if not isinstance(value, dict):
+        raise InvalidRequest(f"the 'params' field must be a JSON object, got {type(value).__name__}")
+    return value
+
+
+async def receive_file(stream: AsyncIterator[bytes], target: Path, path: str, max_bytes: int) -> tuple[int, str]:
+    """Stream one uploaded file to ``target``; returns its size and SHA-256.
+
+    Raises:
+        PayloadTooLarge: more than ``max_bytes``.
+        InvalidUpload: content that does not match the file's extension.
+    """
+    target.parent.mkdir(parents=True, exist_ok=True)
+    digest = hashlib.sha256()
+    size = 0
+    head = b""
+    with open(target, "wb") as out:
+        async for chunk in stream:
+            if len(head) < len(MAGIC_HEAD):
+                head += chunk[: len(MAGIC_HEAD) - len(head)]
+                if len(head) == len(MAGIC_HEAD):
+                    check_magic(path, head)
+            size += len(chunk)
+            if size > max_bytes:
+                raise PayloadTooLarge(f"{path}: larger than {max_bytes} bytes, the limit for one file")
+            digest.update(chunk)
+            out.write(chunk)
+    if len(head) < len(MAGIC_HEAD):
+        check_magic(path, head)
+    return size, digest.hexdigest()

@@ -1,0 +1,162 @@
+"""Small parts: byte ranges, scene paths, depth conversions, JSON logs, settings, Celery config."""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+
+import numpy as np
+import pytest
+from PIL import Image
+from pydantic import ValidationError
+
+from api_schemas.jobs import JobParams
+from service.artifacts import ByteRange, array_to_npy, array_to_png16, parse_range
+from service.errors import InvalidUpload, RangeNotSatisfiable
+from service.logs import JobIdFilter, JsonFormatter, job_context
+from service.settings import QueueKind, Settings
+from service.uploads import check_magic, check_scene_path
+
+
+@pytest.mark.parametrize(
+    ("header", "expected"),
+    [
+        (None, None),
+        ("bytes=0-9", ByteRange(0, 9)),
+        ("bytes=5-", ByteRange(5, 99)),
+        ("bytes=-10", ByteRange(90, 99)),
+        ("bytes=-500", ByteRange(0, 99)),
+        ("bytes=90-500", ByteRange(90, 99)),
+        ("bytes=0-1,5-6", None),  # several ranges: the whole object
+        ("items=0-1", None),
+    ],
+)
+def test_parse_range(header: str | None, expected: ByteRange | None) -> None:
+    assert parse_range(header, 100) == expected
+
+
+@pytest.mark.parametrize("header", ["bytes=100-", "bytes=50-10", "bytes=-0"])
+def test_unsatisfiable_ranges(header: str) -> None:
+    with pytest.raises(RangeNotSatisfiable):
+        parse_range(header, 100)
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "images/00000000.jpg",
+        "images/00000012.PNG",
+        "cams/00000001_cam.txt",
+        "pair.txt",
+        "./pair.txt",
+        "gt_depths/00000003.pfm",
+        "gt_points.ply",
+    ],
+)
+def test_scene_paths_accepted(name: str) -> None:
+    assert check_scene_path(name) == name.removeprefix("./")
+
+
+@pytest.mark.parametrize(
+    ("name", "fragment"),
+    [
+        ("../pair.txt", "'..'"),
+        ("images/../../x.png", "'..'"),
+        ("/pair.txt", "absolute"),
+        ("c:/pair.txt", "absolute"),
+        ("images\\00000000.png", "backslash"),
+        ("images//00000000.png", "empty"),
+        ("images/./00000000.png", "empty or '.'"),
+        ("pair.txt\x00", "control"),
+        ("images/0.png", "not a file of an MVSNet scene"),
+        ("cams/00000000.txt", "not a file of an MVSNet scene"),
+        ("", "1 to 255"),
+    ],
+)
+def test_scene_paths_refused(name: str, fragment: str) -> None:
+    with pytest.raises(InvalidUpload, match=fragment.replace(".", r"\.").replace("(", r"\(")):
+        check_scene_path(name)
+
+
+def test_magic_bytes() -> None:
+    check_magic("images/00000000.jpg", b"\xff\xd8\xff\xe0")
+    check_magic("cams/00000000_cam.txt", b"anything")
+    with pytest.raises(InvalidUpload, match="not a PNG image"):
+        check_magic("images/00000000.png", b"\xff\xd8\xff")
+    with pytest.raises(InvalidUpload, match="empty file"):
+        check_magic("gt_points.ply", b"")
+
+
+def test_depth_conversions_round_trip() -> None:
+    depth = np.array([[1.0, 2.0], [0.0, 4.0]], dtype=np.float32)
+    assert np.array_equal(np.load(io.BytesIO(array_to_npy(depth))), depth)
+    png, lo, hi = array_to_png16(depth)
+    pixels = np.asarray(Image.open(io.BytesIO(png))).astype(np.float64)
+    assert (lo, hi) == (1.0, 4.0) and pixels[1, 0] == 0
+    restored = lo + (pixels - 1) / 65534 * (hi - lo)
+    assert np.allclose(restored[depth > 0], depth[depth > 0], atol=1e-4)
+
+
+def test_json_logs_carry_the_job_id() -> None:
+    stream = io.StringIO()
+    handler = logging.StreamHandler(stream)
+    handler.addFilter(JobIdFilter())
+    handler.setFormatter(JsonFormatter())
+    logger = logging.getLogger("nr2.test.logs")
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    try:
+        with job_context("abc"):
+            logger.info("inside %s", "job", extra={"views": 3})
+        logger.info("outside")
+    finally:
+        logger.removeHandler(handler)
+    inside, outside = (json.loads(line) for line in stream.getvalue().splitlines())
+    assert inside["job_id"] == "abc" and inside["message"] == "inside job" and inside["views"] == 3
+    assert outside["job_id"] is None and outside["level"] == "info"
+
+
+def test_settings_from_the_environment(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
+    monkeypatch.setenv("NR2_QUEUE", "celery")
+    monkeypatch.setenv("NR2_DATA_DIR", str(tmp_path))
+    monkeypatch.setenv("NR2_MAX_VIEWS", "12")
+    settings = Settings()
+    assert settings.queue == QueueKind.celery and settings.max_views == 12
+    assert settings.resolved_database_url == f"sqlite:///{tmp_path / 'nr2.db'}"
+    assert settings.resolved_storage_url == (tmp_path / "objects").resolve().as_uri()
+    with pytest.raises(ValidationError, match="stale_after_seconds"):
+        Settings(heartbeat_seconds=10, stale_after_seconds=5)
+    with pytest.raises(ValidationError, match="max_file_bytes"):
+        Settings(max_file_bytes=10, max_upload_bytes=5)
+
+
+def test_celery_is_configured_for_long_jobs(tmp_path) -> None:
+    from worker.celery_app import celery_config, make_celery
+
+    settings = Settings(data_dir=tmp_path, visibility_timeout_seconds=7200, worker_max_tasks_per_child=5)
+    config = celery_config(settings)
+    assert config["task_acks_late"] and config["task_reject_on_worker_lost"]
+    assert config["worker_prefetch_multiplier"] == 1 and config["accept_content"] == ["json"]
+    assert config["broker_transport_options"]["visibility_timeout"] == 7200
+    assert config["worker_max_tasks_per_child"] == 5 and config["task_ignore_result"]
+    app = make_celery(settings)
+    assert app.conf.task_serializer == "json" and "nr2.run_job" in app.tasks
+
+
+def test_job_params_are_frozen_and_strict() -> None:
+    params = JobParams(views=[3, 1])
+    assert params.views == [1, 3]
+    with pytest.raises(ValidationError):
+        params.num_depth = 8  # type: ignore[misc]
+    with pytest.raises(ValidationError, match="Extra inputs"):
+        JobParams(depth=3)  # type: ignore[call-arg]
+
+
+def test_docs_hold_the_current_settings_table() -> None:
+    from pathlib import Path
+
+    from service.settings import settings_markdown
+
+    docs = (Path(__file__).resolve().parents[2] / "docs" / "SERVICE.md").read_text()
+    assert settings_markdown() in docs, "docs/SERVICE.md is out of date; paste this table:\n" + settings_markdown()
