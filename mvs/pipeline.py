@@ -20,10 +20,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from api_schemas.metrics import ReconstructionMetrics
 from mvs.errors import ConfigError, MVSError, SceneError
+from mvs.fusion import FusionParams, FusionReport, fuse_depth_dir
 from mvs.inference import DepthEstimator, InferenceOptions
 from mvs.io.cams import write_cam
 from mvs.io.pfm import write_pfm
+from mvs.metrics import compute_metrics
 from mvs.model.checkpoint import load_model
 from mvs.model.nr2net import NR2Net
 from mvs.previews import write_view_previews
@@ -234,11 +237,12 @@ def reconstruct_depths(
 
 @dataclass
 class ReconstructResult:
-    """What :func:`reconstruct` did: the depth stage and the output folder."""
+    """What :func:`reconstruct` did: the depth stage, the fusion and the metrics written."""
 
     out_dir: Path
     depth: DepthReport
-    extra: dict = field(default_factory=dict)
+    fusion: FusionReport
+    metrics: ReconstructionMetrics
 
     def to_dict(self) -> dict:
         return {
@@ -249,12 +253,11 @@ class ReconstructResult:
             "depth_seconds": round(self.depth.seconds, 4),
             "precision": self.depth.precision,
             "device": self.depth.device,
-            **self.extra,
+            "points": self.fusion.points,
+            "fusion_seconds": round(self.fusion.seconds, 4),
+            "pointcloud": str(self.fusion.ply_path),
+            "metrics": self.metrics.model_dump(mode="json"),
         }
-
-    def summary_lines(self) -> list[str]:
-        """Human-readable lines about the outputs."""
-        return [f"depth maps: {self.out_dir / 'depths'}"]
 
 
 def reconstruct(
@@ -268,8 +271,11 @@ def reconstruct(
     should_cancel: Callable[[], bool] | None = None,
     skip_existing: bool = True,
 ) -> ReconstructResult:
-    """Depth for every view of a scene, then fusion and metrics; see the module docstring for the layout."""
-    _, report = reconstruct_depths(
+    """Depth for every reference view, then dynamic fusion and metrics; see the module docstring for the layout.
+
+    Fusion uses every depth map present in ``out_dir`` (those of this run and of earlier runs).
+    """
+    scene, report = reconstruct_depths(
         scene_dir,
         out_dir,
         params,
@@ -279,4 +285,15 @@ def reconstruct(
         should_cancel=should_cancel,
         skip_existing=skip_existing,
     )
-    return ReconstructResult(out_dir=Path(out_dir), depth=report)
+    total = len(report.view_seconds) + len(report.skipped)
+    if should_cancel is not None and should_cancel():
+        raise Canceled(f"canceled before fusion ({total} of {total} views done)")
+    if progress:
+        progress(ProgressEvent("fusion", total, total, message=f"fusing ({params.fusion})"))
+    fusion = fuse_depth_dir(scene, out_dir, out_dir, FusionParams(mode=params.fusion, device=params.device))
+    if progress:
+        progress(ProgressEvent("metrics", total, total, message=f"{fusion.points} points in {fusion.seconds:.1f} s"))
+    metrics = compute_metrics(scene, out_dir, fusion, view_seconds=report.view_seconds, depth_seconds=report.seconds)
+    if progress:
+        progress(ProgressEvent("done", total, total, message=f"point cloud {fusion.ply_path}"))
+    return ReconstructResult(out_dir=Path(out_dir), depth=report, fusion=fusion, metrics=metrics)

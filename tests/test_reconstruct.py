@@ -103,6 +103,9 @@ def test_cli_reconstruct(scene, checkpoint, tmp_path) -> None:
     summary = json.loads(res.stdout[res.stdout.index("{"):])
     assert summary["views_computed"] == [0, 1, 2, 3]
     assert (out / "depths" / "00000003.pfm").is_file()
+    assert (out / "points.ply").is_file() and (out / "metrics.json").is_file()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert len(metrics["views"]) == 4 and summary["points"] == metrics["scene"]["points"]
 
 
 def test_cli_refuses_a_checkpoint_of_another_network(scene, tmp_path) -> None:

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import typer
 
-from mvs.fusion import FusionParams, fuse_depth_dir
+from api_schemas.metrics import ReconstructionMetrics
+from mvs.fusion import FusionParams, FusionReport, fuse_depth_dir
 from mvs.metrics import METRICS_FILE, PointMetricParams, compute_metrics
 from mvs.scene import load_scene
 from nr2_cli.output import emit_json, info, result
@@ -44,12 +45,17 @@ def fuse_cmd(
     if as_json:
         emit_json(metrics.model_dump(mode="json"))
         return
+    print_summary(metrics, report, out)
+
+
+def print_summary(metrics: ReconstructionMetrics, report: FusionReport, out: Path) -> None:
+    """The human-readable lines about a fusion and its metrics (also used by ``nr2 reconstruct``)."""
     for view in metrics.views:
         if view.kept_share is not None:
             result(f"view {view.id:4d}  kept {100 * view.kept_share:6.2f} %  confidence {view.mean_confidence:.3f}")
     if report.missing:
         info(f"{len(report.missing)} view(s) without a depth map left out: {report.missing}")
-    result(f"{report.points} points in {report.seconds:.2f} s ({params.mode}): {report.ply_path}")
+    result(f"{report.points} points in {report.seconds:.2f} s ({report.params.mode}): {report.ply_path}")
     if metrics.depth is not None and metrics.depth.abs_rel is not None:
         d = metrics.depth
         result(

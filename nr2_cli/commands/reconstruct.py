@@ -7,7 +7,6 @@ from pathlib import Path
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from mvs.pipeline import ProgressEvent, ReconstructParams, reconstruct
 from nr2_cli.output import emit_json, info, result, stderr
 
 
@@ -35,6 +34,9 @@ def reconstruct_cmd(
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """Estimate a depth and a confidence map per view with NR2-Net, then fuse them into a point cloud."""
+    from mvs.pipeline import ProgressEvent, ReconstructParams, reconstruct
+    from nr2_cli.commands.fuse import print_summary
+
     params = ReconstructParams(
         num_depth=num_depth,
         max_dim=max_dim,
@@ -76,8 +78,8 @@ def reconstruct_cmd(
                f"({summary.depth.device}, {summary.depth.precision})")
     if summary.depth.skipped:
         info(f"skipped {len(summary.depth.skipped)} view(s) already done: {summary.depth.skipped}")
-    for line in summary.summary_lines():
-        result(line)
+    print_summary(summary.metrics, summary.fusion, out)
+    result(f"point cloud: {summary.fusion.ply_path}")
 
 
 def register(app: typer.Typer) -> None:
