@@ -6,7 +6,8 @@ import os
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
+
+from mvs.io import images
 
 # Anchors of a perceptually ordered dark-blue -> green -> yellow ramp (sampled by eye, not copied from a library).
 _RAMP = np.array(
@@ -58,12 +59,10 @@ def colorize_error(error: np.ndarray, max_error: float) -> np.ndarray:
 
 
 def write_png(path: str | os.PathLike, rgb: np.ndarray) -> None:
-    """Write (H, W, 3) uint8 atomically."""
+    """Write (H, W, 3) uint8 atomically (:func:`mvs.io.images.write_png`), creating the folder."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.png")
-    Image.fromarray(rgb).save(tmp)
-    os.replace(tmp, path)
+    images.write_png(path, rgb)
 
 
 def write_view_previews(out_dir: str | os.PathLike, view_id: int, depth: np.ndarray, confidence: np.ndarray,

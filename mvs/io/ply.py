@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -103,7 +104,7 @@ class _Element:
     has_list: bool = False
 
 
-def _parse_header(f, path: Path) -> tuple[str | None, list[_Element], int]:
+def _parse_header(f: BinaryIO, path: Path) -> tuple[str | None, list[_Element], int]:
     """The byte order (None for ASCII), the elements and the number of header lines."""
     first = f.readline()
     if first.strip() != b"ply":
@@ -215,7 +216,7 @@ def read_ply(path: str | os.PathLike) -> PointCloud:
     return PointCloud(points=points, colours=colours, normals=normals)
 
 
-def _read_ascii(f, path: Path, vertex: _Element, skip_lines: int, header_lines: int) -> np.ndarray:
+def _read_ascii(f: BinaryIO, path: Path, vertex: _Element, skip_lines: int, header_lines: int) -> np.ndarray:
     """The vertex rows of an ASCII PLY, as a structured array."""
     rows = []
     for _ in range(skip_lines):

@@ -16,12 +16,12 @@ from svc_helpers import (
     LOCAL_CLIENT,
     make_settings,
     pg_schema_url,
-    reconstruct_with_fusion,
     scene_dir,
     scene_files,
     zip_bytes,
 )
 
+from mvs.pipeline import reconstruct
 from service.api.app import create_app
 from service.context import Services, build_services
 from service.queues import FakeQueue
@@ -100,7 +100,7 @@ def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture
 def engine(tiny_checkpoint: Path) -> Engine:
     """The real engine with the tiny network, fusing and measuring after the depth maps."""
-    return Engine(tiny_checkpoint, "cpu", reconstruct=reconstruct_with_fusion)
+    return Engine(tiny_checkpoint, "cpu", reconstruct=reconstruct)
 
 
 @pytest.fixture

@@ -115,27 +115,3 @@ def wait_until(condition: Callable[[], bool], timeout: float = 30.0, interval: f
             return
         time.sleep(interval)
     raise AssertionError(f"condition not met within {timeout} s")
-
-
-def reconstruct_with_fusion(scene_dir, out_dir, params, *, progress=None, **kwargs):  # noqa: ANN001, ANN201
-    """``mvs.pipeline.reconstruct``, then fusion and metrics as the pipeline's docstring describes
-    them (``points.ply``, ``metrics.json``, progress stages "fusion" and "metrics"), when the engine
-    has not written them itself (fusion is not wired into ``reconstruct`` yet)."""
-    from mvs.fusion import FusionParams, fuse_depth_dir
-    from mvs.metrics import compute_metrics
-    from mvs.pipeline import ProgressEvent, reconstruct
-    from mvs.scene import load_scene
-
-    result = reconstruct(scene_dir, out_dir, params, progress=progress, **kwargs)
-    if not (Path(out_dir) / "points.ply").exists():
-        scene = load_scene(scene_dir, views=params.views)
-        n = len(scene.views)
-        if progress:
-            progress(ProgressEvent("fusion", n, n, message=f"fusing {n} depth maps ({params.fusion})"))
-        report = fuse_depth_dir(scene, out_dir, out_dir, FusionParams(mode=params.fusion, device="cpu"))
-        if progress:
-            progress(ProgressEvent("metrics", n, n, message="measuring"))
-        compute_metrics(
-            scene, out_dir, report, view_seconds=result.depth.view_seconds, depth_seconds=result.depth.seconds
-        )
-    return result

@@ -15,7 +15,6 @@ from PIL import Image
 from svc_helpers import (
     LOCAL_CLIENT,
     make_settings,
-    reconstruct_with_fusion,
     scene_dir,
     scene_files,
     tar_bytes,
@@ -26,6 +25,7 @@ from svc_helpers import (
 from api_schemas.jobs import Job, JobStatus
 from api_schemas.metrics import ReconstructionMetrics
 from api_schemas.problems import PROBLEM_MEDIA_TYPE
+from mvs.pipeline import reconstruct
 from service.api.app import create_app
 from service.context import build_services
 from service.queues import FakeQueue
@@ -179,7 +179,7 @@ def test_cancel_uploading_queued_and_running(client: TestClient, scene_zip: byte
             if event.view_id is not None:
                 assert client.post(f"/jobs/{running}/cancel").json()["cancel_requested"]
 
-        return reconstruct_with_fusion(*args, progress=relay, **kwargs)
+        return reconstruct(*args, progress=relay, **kwargs)
 
     worker_ctx.engine._reconstruct = cancel_after_first_view
     try:

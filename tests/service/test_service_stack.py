@@ -150,8 +150,7 @@ def test_real_stack_end_to_end_and_a_killed_worker(stack, tmp_path: Path) -> Non
     assert "WorkerLostError" in worker.log() or "exited with 'signal 9" in worker.log()
     assert worker.alive()
 
-    # 3. The fused point cloud, once the engine writes one.
-    if "points.ply" not in artifacts:
-        pytest.xfail("mvs.pipeline.reconstruct does not write points.ply yet (fusion not wired into it)")
+    # 3. The fused point cloud.
+    assert "points.ply" in artifacts
     cloud = fetch(client, f"/jobs/{job_id}/pointcloud")
     assert cloud.startswith(b"ply") and hashlib.sha256(cloud).hexdigest() == artifacts["points.ply"]["sha256"]
