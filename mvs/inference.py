@@ -179,7 +179,7 @@ class InferenceOptions:
         num_src: source views per reference (best first from pair.txt).
         precision: "auto", "fp32", "bf16" (CPU or CUDA) or "fp16" (CUDA).
         device: "auto", "cpu", "cuda", "cuda:1", ...
-        sweep: "forward" (near to far; the paper at test time) or "backward".
+        sweep: "forward" (near to far; the paper at test time), "backward", or None for the model config's.
         refine_radius: neighbours on each side for the sub-plane refinement (0 disables it).
     """
 
@@ -187,7 +187,7 @@ class InferenceOptions:
     num_src: int = 4
     precision: str = "auto"
     device: str = "auto"
-    sweep: str = "forward"
+    sweep: str | None = None
     refine_radius: int = 1
 
     def __post_init__(self) -> None:
@@ -195,7 +195,7 @@ class InferenceOptions:
             raise ConfigError(f"num_depth must be >= 2, got {self.num_depth}")
         if self.num_src < 1:
             raise ConfigError(f"num_src must be >= 1, got {self.num_src}")
-        if self.sweep not in SWEEPS:
+        if self.sweep is not None and self.sweep not in SWEEPS:
             raise ConfigError(f"sweep must be one of {SWEEPS}, got {self.sweep!r}")
         if self.precision not in PRECISIONS:
             raise ConfigError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
@@ -226,6 +226,7 @@ class DepthEstimator:
         self.device = resolve_device(self.options.device)
         self.precision = resolve_precision(self.options.precision, self.device)
         self.model = model.to(self.device).eval()
+        self.sweep = self.options.sweep if self.options.sweep is not None else model.cfg.sweep
         self._images: dict[int, np.ndarray] = {}
         self._cameras: dict[int, Camera] = {}
         self._features: dict[int, torch.Tensor] = {}
@@ -273,7 +274,7 @@ class DepthEstimator:
         cam = self._cameras[ref_id]
         dmin = torch.tensor([cam.depth_min], dtype=torch.float32, device=self.device)
         dmax = torch.tensor([cam.depth_max], dtype=torch.float32, device=self.device)
-        return sweep_hypotheses(dmin, dmax, self.options.num_depth, self.options.sweep)
+        return sweep_hypotheses(dmin, dmax, self.options.num_depth, self.sweep)
 
     def estimate(self, ref_id: int, src_ids: Sequence[int]) -> DepthResult:
         """Depth and confidence of one reference view from the given source views."""

@@ -184,3 +184,13 @@ def test_config_validation_and_round_trip() -> None:
             NR2Config(**bad)
     with pytest.raises(ConfigError, match="unknown"):
         NR2Config.from_dict({"colour": 1})
+
+
+def test_estimator_sweep_defaults_to_the_model_config() -> None:
+    model = build_model(dataclasses.replace(TINY, sweep="backward"))
+    est = DepthEstimator(model, InferenceOptions(num_depth=5, precision="fp32", device="cpu"))
+    est.add_view(0, np.zeros((16, 24, 3), dtype=np.uint8), _camera(0.0))
+    assert est.hypotheses(0)[0, 0].item() == pytest.approx(5.0)
+    est = DepthEstimator(model, InferenceOptions(num_depth=5, precision="fp32", device="cpu", sweep="forward"))
+    est.add_view(0, np.zeros((16, 24, 3), dtype=np.uint8), _camera(0.0))
+    assert est.hypotheses(0)[0, 0].item() == pytest.approx(1.0)
