@@ -245,7 +245,8 @@ class DepthEstimator:
     def features(self, view_id: int) -> torch.Tensor:
         """(1, C, H, W) cached features of a registered view."""
         if view_id not in self._features:
-            img = torch.from_numpy(np.ascontiguousarray(self._images[view_id]).copy()).permute(2, 0, 1).unsqueeze(0).to(self.device)
+            pixels = torch.from_numpy(np.array(self._images[view_id], copy=True))
+            img = pixels.permute(2, 0, 1).unsqueeze(0).to(self.device)
             with torch.inference_mode(), autocast(self.device, self.precision):
                 feat = self.model.extract_features(standardize_images(img))
             self._features[view_id] = feat

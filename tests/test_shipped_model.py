@@ -45,8 +45,8 @@ def test_shipped_model_is_far_better_than_chance(seed: int, kind: str) -> None:
 
 # The stated tolerance of the reduced-precision mode (docs/benchmarks.md): against fp32, confidence within
 # 0.02 everywhere, median relative depth difference below 0.1 %, and the mean relative error against the
-# ground truth within 5 % of its fp32 value (+ 0.01). Pixels whose two best planes are almost tied may pick the other one (a flip), so
-# the share of pixels within 1 % of fp32 is only required to stay above 75 %.
+# ground truth within 5 % of its fp32 value (+ 0.01). Pixels whose two best planes are almost tied may pick
+# the other one (a flip), so the share of pixels within 1 % of fp32 is only required to stay above 75 %.
 @pytest.mark.parametrize("seed,kind", [(3_000_000, "object"), (3_000_002, "outdoor")])
 def test_bf16_depth_stays_within_the_stated_tolerance_of_fp32(seed: int, kind: str) -> None:
     sample = generate_sample(seed, kind=kind, views=4, size=(96, 80))
