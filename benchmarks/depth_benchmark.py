@@ -61,11 +61,11 @@ def run_one(width: int, height: int, num_depth: int, precision: str, views: int,
     warm.estimate(0, list(range(1, views)))  # one-off kernel selection, not part of the timing
     del warm
     before = rss_mib()
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     est.estimate(0, list(range(1, views)))
-    seconds = time.perf_counter() - start
+    seconds, cpu = time.perf_counter() - start, time.process_time() - cpu_start
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return {"seconds": seconds, "peak_mib": peak, "added_mib": peak - before}
+    return {"seconds": seconds, "cpu_seconds": cpu, "peak_mib": peak, "added_mib": peak - before}
 
 
 def main() -> None:
@@ -90,7 +90,8 @@ def main() -> None:
                     cmd += ["--checkpoint", args.checkpoint]
                 res = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
                 rows.append({"size": f"{w}x{h}", "D": d, "precision": p, **res})
-                print(f"{w}x{h} D={d:4d} {p}: {res['seconds']:7.2f} s/view  peak {res['peak_mib']:7.0f} MiB "
+                print(f"{w}x{h} D={d:4d} {p}: {res['seconds']:7.2f} s/view ({res['cpu_seconds']:7.2f} s CPU)  "
+                      f"peak {res['peak_mib']:7.0f} MiB "
                       f"(+{res['added_mib']:.0f} MiB)", flush=True)
     cpu = "unknown"
     try:
@@ -104,14 +105,16 @@ def main() -> None:
         f"Python {platform.python_version()}; {args.views} views per reference (1 + {args.views - 1} sources); "
         f"date {time.strftime('%Y-%m-%d')}.",
         "Command: `.venv/bin/python benchmarks/depth_benchmark.py --out docs/benchmarks.md`.",
-        "Peak = peak resident memory of the process (ru_maxrss); added = peak minus the resident memory just",
-        "before the view (network and cached image features already in memory).",
+        "s / view = wall time of one reference view; CPU s = process CPU time of it (all threads), which is",
+        "less sensitive to other load on a shared machine. Peak = peak resident memory of the process",
+        "(ru_maxrss); added = peak minus the resident memory just before the view (network and cached image",
+        "features already in memory).",
         "",
-        "| size | D | precision | s / view | peak MiB | added MiB |",
-        "|---|---|---|---|---|---|",
+        "| size | D | precision | s / view | CPU s / view | peak MiB | added MiB |",
+        "|---|---|---|---|---|---|---|",
     ]
-    lines += [f"| {r['size']} | {r['D']} | {r['precision']} | {r['seconds']:.2f} | {r['peak_mib']:.0f} | "
-              f"{r['added_mib']:.0f} |" for r in rows]
+    lines += [f"| {r['size']} | {r['D']} | {r['precision']} | {r['seconds']:.2f} | {r['cpu_seconds']:.2f} | "
+              f"{r['peak_mib']:.0f} | {r['added_mib']:.0f} |" for r in rows]
     lines += ["", "## Peak memory against D (flat: the probability volume is never stored)", ""]
     for size in sorted({r["size"] for r in rows}):
         for p in PRECISIONS:
