@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from datetime import datetime
 from enum import StrEnum
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -59,7 +59,13 @@ STAGE_PERCENT: dict[JobStage, tuple[float, float]] = {
 FusionMode = Literal["nr2", "d2hc", "fixed"]
 """``nr2``: the paper's dynamic fusion, whose confidence threshold depends on the number of
 consistent views; ``d2hc``: dynamic consistency with D2HC-RMVSNet's fixed confidence threshold;
-``fixed``: one fixed consistency test (the classic MVSNet fusion)."""
+``fixed``: one fixed consistency test (the classic MVSNet fusion).
+
+The one list of fusion modes of the API, the worker, the client and ``metrics.json``; the engine's
+``mvs.fusion.FUSION_MODES`` must name the same modes (a test compares them)."""
+
+FUSION_MODES: tuple[str, ...] = get_args(FusionMode)
+"""The fusion modes as a tuple, in the order of :data:`FusionMode`."""
 
 Precision = Literal["auto", "fp32", "fp16", "bf16"]
 

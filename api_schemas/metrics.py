@@ -17,6 +17,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from api_schemas.jobs import FusionMode
+
 SCHEMA_PATH = Path(__file__).with_name("metrics.schema.json")
 
 
@@ -81,7 +83,7 @@ class SceneMetrics(_Strict):
 class FusionSettings(_Strict):
     """The fusion settings used (mirrors ``mvs.fusion.FusionParams``), so a cloud can be reproduced."""
 
-    mode: Literal["nr2", "d2hc", "fixed"]
+    mode: FusionMode
     mu_min: int
     mu_max: int
     eps_per_mu: float

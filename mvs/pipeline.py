@@ -22,7 +22,7 @@ from pathlib import Path
 
 from api_schemas.metrics import ReconstructionMetrics
 from mvs.errors import ConfigError, MVSError, SceneError
-from mvs.fusion import FusionParams, FusionReport, fuse_depth_dir
+from mvs.fusion import FUSION_MODES, FusionParams, FusionReport, fuse_depth_dir
 from mvs.inference import DepthEstimator, InferenceOptions
 from mvs.io.cams import write_cam
 from mvs.io.pfm import write_pfm
@@ -32,7 +32,6 @@ from mvs.model.nr2net import NR2Net
 from mvs.previews import write_view_previews
 from mvs.scene import Scene, load_scene, prepare_view
 
-FUSION_MODES = ("nr2", "d2hc", "fixed")
 STAGES = ("loading", "depth", "fusion", "metrics", "done")
 
 

@@ -38,7 +38,7 @@ from service.context import Services
 from service.errors import Conflict, InvalidRequest, InvalidScene, InvalidUpload, NotFound, Unavailable
 from service.logs import job_context
 from service.storage import input_key, job_prefix
-from service.store.jobstore import FileEntry
+from service.store.jobstore import FileEntry, utcnow
 from service.store.tables import ArtifactRow, JobRow
 from service.uploads import (
     UploadLimits,
@@ -58,7 +58,14 @@ MAX_IDEMPOTENCY_KEY = 255
 
 
 def job_view(row: JobRow, fusion_seconds_per_view: float | None = None, now: datetime | None = None) -> Job:
-    """The API's view of a job row, with the ETA from the measured view times."""
+    """The API's view of a job row, with the ETA from the measured view times.
+
+    Args:
+        row: the job.
+        fusion_seconds_per_view: fusion + metrics + store seconds per view of recent jobs
+            (``JobStore.fusion_seconds_per_view``), for the part of the ETA after the depth maps.
+        now: the time the ETA is computed for (default: now).
+    """
     timings = JobTimings.model_validate(row.timings or {})
     status = JobStatus(row.status)
     return Job(
@@ -69,7 +76,7 @@ def job_view(row: JobRow, fusion_seconds_per_view: float | None = None, now: dat
         views_total=row.views_total,
         views_done=row.views_done,
         percent=100.0 if status == JobStatus.succeeded else row.percent,
-        eta_seconds=_eta(row, timings, fusion_seconds_per_view),
+        eta_seconds=_eta(row, timings, fusion_seconds_per_view, now or utcnow()),
         error=row.error,
         cancel_requested=row.cancel_requested,
         attempts=row.attempts,
@@ -84,9 +91,14 @@ def job_view(row: JobRow, fusion_seconds_per_view: float | None = None, now: dat
     )
 
 
-def _eta(row: JobRow, timings: JobTimings, fusion_seconds_per_view: float | None) -> float | None:
-    """Remaining views times the mean measured view time, plus the fusion time per view that
-    recent jobs needed; None before the first view is measured."""
+def _eta(row: JobRow, timings: JobTimings, fusion_seconds_per_view: float | None, now: datetime) -> float | None:
+    """Seconds to the end of a running job; None while nothing has been measured.
+
+    Depth stage: the remaining views times the mean measured view time, less the time the view
+    in progress has already run (since the last update of the job, at most one view time, so the
+    estimate counts down between two views), plus the fusion, metrics and store time per view
+    that recent jobs needed, for every view. Later stages: that last part alone.
+    """
     if row.status == JobStatus.succeeded:
         return 0.0
     if row.status != JobStatus.running or row.views_total <= 0:
@@ -94,10 +106,12 @@ def _eta(row: JobRow, timings: JobTimings, fusion_seconds_per_view: float | None
     tail = (fusion_seconds_per_view or 0.0) * row.views_total
     if row.stage in (JobStage.fusion, JobStage.metrics, JobStage.store):
         return round(tail, 1) if fusion_seconds_per_view is not None else None
-    if timings.mean_view_seconds is None:
+    mean = timings.mean_view_seconds
+    if mean is None:
         return None
     remaining = max(row.views_total - row.views_done, 0)
-    return round(remaining * timings.mean_view_seconds + tail, 1)
+    running_for = min(max((now - row.updated_at).total_seconds(), 0.0), mean) if remaining else 0.0
+    return round(remaining * mean - running_for + tail, 1)
 
 
 def get_job(services: Services, owner: str, job_id: str) -> Job:

@@ -18,6 +18,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from typing import TYPE_CHECKING, Protocol
 
 from service.errors import Unavailable
+from service.settings import redacted_url
 
 if TYPE_CHECKING:
     from celery import Celery
@@ -170,6 +171,8 @@ class CeleryQueue:
         self.app = app
         self.queue_name = queue_name
         self.broker_url = broker_url
+        self.broker_name = redacted_url(broker_url)
+        """The broker URL without its password, for messages."""
         self._redis = None
 
     def _client(self):  # noqa: ANN202 - redis.Redis, imported lazily
@@ -190,7 +193,7 @@ class CeleryQueue:
                 retry_policy={"max_retries": 3, "interval_start": 0.2, "interval_step": 0.5},
             )
         except Exception as exc:  # kombu raises many connection error types
-            raise Unavailable(f"the job queue ({self.broker_url}) did not take job {job_id}: {exc}") from exc
+            raise Unavailable(f"the job queue ({self.broker_name}) did not take job {job_id}: {exc}") from exc
 
     def length(self) -> int | None:
         try:
@@ -206,7 +209,7 @@ class CeleryQueue:
         try:
             self._client().ping()
         except Exception as exc:
-            raise Unavailable(f"broker {self.broker_url} does not answer: {exc}") from exc
+            raise Unavailable(f"broker {self.broker_name} does not answer: {exc}") from exc
 
     def close(self) -> None:
         if self._redis is not None:

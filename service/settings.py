@@ -9,6 +9,7 @@ from __future__ import annotations
 from enum import StrEnum
 from functools import lru_cache
 from pathlib import Path
+from urllib.parse import urlsplit, urlunsplit
 
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -136,6 +137,20 @@ class Settings(BaseSettings):
     def max_archive_request_bytes(self) -> int:
         """Body limit of ``POST /jobs`` with an archive: the scene plus room for the form."""
         return self.max_upload_bytes + self.max_request_bytes
+
+
+def redacted_url(url: str) -> str:
+    """``url`` without its password (for messages and open endpoints such as ``/readyz``).
+
+    >>> redacted_url("redis://:s3cret@redis:6379/0"), redacted_url("redis://127.0.0.1:6379/0")
+    ('redis://:***@redis:6379/0', 'redis://127.0.0.1:6379/0')
+    """
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    user = parts.username or ""
+    host = parts.netloc.rsplit("@", 1)[1]
+    return urlunsplit(parts._replace(netloc=f"{user}:***@{host}"))
 
 
 @lru_cache(maxsize=1)

@@ -11,7 +11,7 @@ from pydantic import ValidationError
 from nr2_cli.errors import EXIT_CONFIG, register_errors
 from nr2_cli.output import emit_json, info, result
 from service.errors import NotFound, ServiceConfigError, ServiceError
-from service.settings import QueueKind, Settings, get_settings
+from service.settings import QueueKind, Settings, get_settings, redacted_url
 
 EXIT_SERVICE = 20
 EXIT_NOT_FOUND = 21
@@ -94,7 +94,7 @@ def worker_cmd(
 
     settings = load_settings()
     celery = make_celery(settings)
-    info(f"nr2 worker on {settings.broker_url} queue {settings.celery_queue}, concurrency {concurrency}")
+    info(f"nr2 worker on {redacted_url(settings.broker_url)} queue {settings.celery_queue}, concurrency {concurrency}")
     celery.worker_main(
         [
             "worker",

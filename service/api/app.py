@@ -10,8 +10,9 @@ from fastapi import FastAPI
 
 import mvs
 from api_schemas.jobs import JobCreate
+from api_schemas.problems import Problem
 from service.api.middleware import BodyLimitMiddleware, JobContextMiddleware, MetricsMiddleware
-from service.api.problems import install_problem_handlers
+from service.api.problems import INTERNAL_ERROR, install_problem_handlers
 from service.api.routes import events, jobs, results, system
 from service.context import Services, build_services
 from service.metrics import ServiceMetrics
@@ -80,15 +81,20 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
 
 
 def _openapi(app: FastAPI) -> dict:
-    """The generated schema plus the models only named in hand-written request bodies."""
+    """The generated schema, completed: the models only named in hand-written bodies (``JobCreate``,
+    ``Problem``), and the 500 problem answer on every operation (any route can fail unexpectedly)."""
     if app.openapi_schema is None:
         from fastapi.openapi.utils import get_openapi
 
         schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
         components = schema.setdefault("components", {}).setdefault("schemas", {})
-        extra = JobCreate.model_json_schema(ref_template="#/components/schemas/{model}")
-        for name, definition in extra.pop("$defs", {}).items():
-            components.setdefault(name, definition)
-        components.setdefault("JobCreate", extra)
+        for model in (JobCreate, Problem):
+            extra = model.model_json_schema(ref_template="#/components/schemas/{model}")
+            for name, definition in extra.pop("$defs", {}).items():
+                components.setdefault(name, definition)
+            components.setdefault(model.__name__, extra)
+        for operations in schema.get("paths", {}).values():
+            for operation in operations.values():
+                operation.setdefault("responses", {}).setdefault("500", INTERNAL_ERROR)
         app.openapi_schema = schema
     return app.openapi_schema

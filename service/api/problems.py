@@ -47,18 +47,30 @@ def problem(
     return ProblemResponse(content, status_code=status, headers=headers)
 
 
+PROBLEM_SCHEMA_REF = "#/components/schemas/Problem"
+
+
+def problem_response(description: str) -> dict[str, Any]:
+    """An OpenAPI response whose body is a problem-details document (the only error body sent)."""
+    return {"description": description, "content": {PROBLEM_MEDIA_TYPE: {"schema": {"$ref": PROBLEM_SCHEMA_REF}}}}
+
+
 PROBLEM_RESPONSES: dict[int | str, dict[str, Any]] = {
-    code: {"model": Problem, "content": {PROBLEM_MEDIA_TYPE: {}}, "description": text}
+    code: problem_response(text)
     for code, text in {
         401: "Missing, malformed, unknown or revoked API key.",
         404: "No such job for this key (another key's job reads as not found).",
         409: "The request does not fit the job's status.",
         413: "Content too large.",
         422: "Invalid parameters, upload or scene.",
+        502: "The object storage failed or holds something unexpected.",
         503: "A dependency is unavailable.",
     }.items()
 }
 """Error responses every job route documents in the OpenAPI schema."""
+
+INTERNAL_ERROR = problem_response("An unexpected error; the server log has the details.")
+"""The 500 answer, documented on every route (``service.api.app`` adds it)."""
 
 
 def install_problem_handlers(app: FastAPI) -> None:

@@ -139,6 +139,58 @@ def test_unreachable_server_and_bad_key_through_main(
     assert "error (not authorized)" in capsys.readouterr().err
 
 
+def test_every_failure_kind_has_its_own_exit_code() -> None:
+    from nr2_cli.commands.client import CLIENT_EXIT_CODES
+    from nr2_cli.errors import ERROR_TABLE
+
+    codes = {kind: code for kind, code, _ in CLIENT_EXIT_CODES}
+    # One code per kind a script may act on (LimitExceeded and RequestRejected: both "the server refuses").
+    distinct = {code for kind, code in codes.items() if kind.__name__ != "LimitExceeded"}
+    assert len(distinct) == len(codes) - 1
+    engine_codes = {code for kind, code, _ in ERROR_TABLE if kind.__module__.startswith("mvs")}
+    assert not distinct & (engine_codes | {0, 1, 2}), "client codes collide with engine or usage codes"
+
+
+def test_not_found_and_refused_requests_through_main(
+    live_server, scene: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    from nr2_cli import app as app_module
+    from nr2_cli.commands.client import EXIT_NOT_FOUND, EXIT_REJECTED
+
+    def main(*args: str) -> int:
+        monkeypatch.setattr(sys, "argv", ["nr2", *args, "--server", live_server.url])
+        try:
+            app_module.main()
+        except SystemExit as exc:
+            return int(exc.code or 0)
+        return 0
+
+    unknown = "0123456789abcdef0123456789abcdef"
+    assert main("status", unknown, "--json") == EXIT_NOT_FOUND
+    captured = capsys.readouterr()
+    assert captured.out == "" and f"error (not found): GET /jobs/{unknown} -> HTTP 404" in captured.err
+    assert f"job {unknown} not found" in captured.err
+    job_id = json.loads(invoke(CliRunner(), "submit", str(scene), "--server", live_server.url, *FAST, "--json")
+                        .stdout)["job"]["id"]  # fmt: skip
+    assert main("cancel", job_id) == 0
+    capsys.readouterr()
+    assert main("cancel", job_id) == EXIT_REJECTED
+    assert f"job {job_id} is already canceled; there is nothing to cancel" in capsys.readouterr().err
+
+
+def test_api_key_from_the_flag_or_the_environment(runner, live_server, services) -> None:
+    _, key = services.keys.create("ci")
+    missing = invoke(runner, "list", "--server", live_server.url)
+    assert classify(missing.exception) == (EXIT_AUTH, "not authorized")
+    assert "give an API key with --api-key or NR2_API_KEY" in str(missing.exception)
+    by_flag = invoke(runner, "list", "--server", live_server.url, "--api-key", key, "--json")
+    assert by_flag.exit_code == 0 and json.loads(by_flag.stdout)["total"] == 0
+    by_env = invoke(runner, "list", "--json", env={"NR2_SERVER": live_server.url, "NR2_API_KEY": key})
+    assert by_env.exit_code == 0 and json.loads(by_env.stdout)["items"] == []
+    wrong = invoke(runner, "list", env={"NR2_SERVER": live_server.url, "NR2_API_KEY": "nr2_0000_bad"})
+    assert classify(wrong.exception) == (EXIT_AUTH, "not authorized") and "was refused" in str(wrong.exception)
+
+
 def test_download_command_resumes_and_summarises(runner, live_server, run_queued, scene: Path, tmp_path: Path) -> None:
     res = invoke(runner, "submit", str(scene), "--server", live_server.url, *FAST, "--json")
     job_id = json.loads(res.stdout)["job"]["id"]
@@ -158,7 +210,7 @@ def test_summaries() -> None:
     from datetime import UTC, datetime
 
     from api_schemas.jobs import Job, JobParams, JobStage, JobStatus
-    from api_schemas.metrics import ReconstructionMetrics, SceneMetrics
+    from api_schemas.metrics import DepthMetrics, PointMetrics, ReconstructionMetrics, SceneMetrics
 
     now = datetime.now(UTC)
     job = Job(
@@ -173,4 +225,15 @@ def test_summaries() -> None:
         "points: 1234",
         "depth time: 6.0 s (2.00 s per view)",
         "fusion time: 1.5 s",
+    ]
+    depth = DepthMetrics(pixels=100, coverage=0.9, abs_rel=0.0312, within_1pct=0.25, within_2pct=0.5, within_5pct=0.875)
+    points = PointMetrics(
+        tau=0.01, cap=0.1, voxel=None, reconstruction_points=200, gt_points=400, accuracy=0.004,
+        completeness=0.0125, overall=0.00825, precision=0.8, recall=0.25, fscore=2 * 0.8 * 0.25 / 1.05,
+    )  # fmt: skip
+    quality = ReconstructionMetrics(views=[], scene=scene, fusion=None, depth=depth, points=points)
+    assert metrics_lines(quality)[-2:] == [
+        "depth vs ground truth: abs rel 0.0312, within 1/2/5 %: 25.0% / 50.0% / 87.5%, coverage 90.0%",
+        "cloud vs ground truth: precision 80.0%, recall 25.0%, F-score 0.381 at tau 0.01; "
+        "accuracy 0.004, completeness 0.0125",
     ]

@@ -6,6 +6,8 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +23,7 @@ from svc_helpers import (
     upload,
     zip_bytes,
 )
+from svc_stack import free_port
 
 from api_schemas.jobs import Job, JobStatus
 from api_schemas.metrics import ReconstructionMetrics
@@ -28,7 +31,9 @@ from api_schemas.problems import PROBLEM_MEDIA_TYPE
 from mvs.pipeline import reconstruct
 from service.api.app import create_app
 from service.context import build_services
-from service.queues import FakeQueue
+from service.queues import CeleryQueue, FakeQueue
+from service.store.db import Database
+from worker.celery_app import make_celery
 from worker.pipeline import WorkerContext, run_job
 
 PARAMS = {"num_depth": 16, "max_dim": 64}
@@ -96,6 +101,69 @@ def test_range_requests_and_etags(client: TestClient, scene_zip: bytes, run_queu
     assert bad.headers["content-type"] == PROBLEM_MEDIA_TYPE
     etag = client.get(f"/jobs/{job.id}/depth/1").headers["etag"]
     assert client.get(f"/jobs/{job.id}/depth/1", headers={"If-None-Match": etag}).status_code == 304
+
+
+@pytest.mark.parametrize("kind", ["depth", "confidence"])
+def test_view_maps_in_every_format(client: TestClient, scene_zip: bytes, run_queued, tmp_path: Path, kind: str) -> None:
+    from service.artifacts import pfm_to_array
+
+    job = create_and_run(client, scene_zip, run_queued)
+    folder = {"depth": "depths", "confidence": "confidence"}[kind]
+    stored = {a["name"]: a for a in client.get(f"/jobs/{job.id}/artifacts").json()["items"]}[f"{folder}/00000001.pfm"]
+    pfm = client.get(f"/jobs/{job.id}/{kind}/1", params={"format": "pfm"})
+    assert pfm.status_code == 200 and pfm.content.startswith(b"Pf")
+    assert hashlib.sha256(pfm.content).hexdigest() == stored["sha256"]
+    assert pfm.content == client.get(f"/jobs/{job.id}/{kind}/1").content  # pfm is the default
+    values = pfm_to_array(pfm.content)
+    assert values.dtype == np.float32 and values.ndim == 2 and np.isfinite(values).all()
+
+    npy = client.get(f"/jobs/{job.id}/{kind}/1", params={"format": "npy"})
+    assert npy.status_code == 200 and npy.headers["content-type"] == "application/octet-stream"
+    assert npy.headers["x-source-sha256"] == stored["sha256"]
+    assert npy.headers["content-disposition"].endswith(f'{kind}_00000001.npy"')
+    assert np.array_equal(np.load(io.BytesIO(npy.content), allow_pickle=False), values)
+
+    png = client.get(f"/jobs/{job.id}/{kind}/1", params={"format": "png"})
+    assert png.status_code == 200 and png.headers["content-type"] == "image/png"
+    pixels = np.asarray(Image.open(io.BytesIO(png.content)))
+    assert pixels.dtype == np.uint16 and pixels.shape == values.shape
+    lo, hi = float(png.headers["x-value-min"]), float(png.headers["x-value-max"])
+    valid = values > 0
+    assert (lo, hi) == pytest.approx((values[valid].min(), values[valid].max()))
+    assert np.array_equal(pixels > 0, valid)
+    restored = lo + (pixels[valid].astype(np.float64) - 1) / 65534 * (hi - lo)
+    assert np.abs(restored - values[valid]).max() <= (hi - lo) / 65534
+
+    # Conversions answer ranges and conditional requests like stored files.
+    etags = {pfm.headers["etag"], npy.headers["etag"], png.headers["etag"]}
+    assert len(etags) == 3 and all(stored["sha256"] in tag for tag in etags)
+    part = client.get(f"/jobs/{job.id}/{kind}/1", params={"format": "npy"}, headers={"Range": "bytes=10-"})
+    assert part.status_code == 206 and part.content == npy.content[10:]
+    assert part.headers["content-range"] == f"bytes 10-{len(npy.content) - 1}/{len(npy.content)}"
+    stale = client.get(
+        f"/jobs/{job.id}/{kind}/1", params={"format": "png"}, headers={"Range": "bytes=0-3", "If-Range": '"old"'}
+    )
+    assert stale.status_code == 200 and stale.content == png.content  # the tag changed: the whole body
+    cached = client.get(
+        f"/jobs/{job.id}/{kind}/1", params={"format": "png"}, headers={"If-None-Match": png.headers["etag"]}
+    )
+    assert cached.status_code == 304 and cached.content == b""
+    outside = client.get(
+        f"/jobs/{job.id}/{kind}/1", params={"format": "npy"}, headers={"Range": f"bytes={len(npy.content)}-"}
+    )
+    assert outside.status_code == 416 and outside.headers["content-type"] == PROBLEM_MEDIA_TYPE
+
+
+def test_ranges_on_the_point_cloud_and_any_artifact(client: TestClient, scene_zip: bytes, run_queued) -> None:
+    job = create_and_run(client, scene_zip, run_queued)
+    for path in ("pointcloud", "artifacts/metrics.json", "artifacts/previews/00000000_depth.png"):
+        full = client.get(f"/jobs/{job.id}/{path}")
+        assert full.status_code == 200 and full.headers["accept-ranges"] == "bytes"
+        assert int(full.headers["content-length"]) == len(full.content) > 10
+        head = client.get(f"/jobs/{job.id}/{path}", headers={"Range": "bytes=0-9"})
+        assert head.status_code == 206 and head.content == full.content[:10], path
+        rest = client.get(f"/jobs/{job.id}/{path}", headers={"Range": "bytes=10-", "If-Range": full.headers["etag"]})
+        assert rest.status_code == 206 and head.content + rest.content == full.content, path
 
 
 def test_file_by_file_upload_then_commit(client: TestClient, scene: Path, run_queued) -> None:
@@ -229,27 +297,125 @@ def test_metrics_health_options_and_openapi(client: TestClient, scene_zip: bytes
     create_and_run(client, scene_zip, run_queued)
     assert client.get("/healthz").json()["status"] == "ok"
     ready = client.get("/readyz").json()
-    assert ready["status"] == "ready" and set(ready["checks"]) == {"database", "storage", "queue"}
+    assert ready["status"] == "ready" and set(ready["checks"]) == {"database", "storage", "broker"}
+    assert ready["checks"]["database"] == {"ok": True, "detail": "sqlite database answers"}
+    assert ready["checks"]["storage"] == {"ok": True, "detail": "file object storage answers"}
+    assert ready["checks"]["broker"] == {"ok": True, "detail": "fake executor answers"}
     text = client.get("/metrics").text
     assert 'nr2_jobs{status="succeeded"} 1.0' in text
     assert "nr2_queue_length 0.0" in text and "nr2_view_seconds_count 3.0" in text
     assert 'nr2_http_request_duration_seconds_count{method="GET",route="/jobs/{job_id}",status="200"}' in text
     options = client.get("/options").json()
     assert options["defaults"]["num_depth"] == 256 and options["limits"]["max_views"] == 8
+    # A job waiting for a worker, and one uploading.
+    upload(client, scene_zip, PARAMS)
+    client.post("/jobs", json={})
+    text = client.get("/metrics").text
+    assert "nr2_queue_length 1.0" in text and 'nr2_jobs{status="queued"} 1.0' in text
+    assert 'nr2_jobs{status="uploading"} 1.0' in text and 'nr2_jobs{status="failed"} 0.0' in text
+    assert 'nr2_http_request_duration_seconds_count{method="POST",route="/jobs",status="202"} 2.0' in text
+
+
+def test_openapi_is_a_valid_document(client: TestClient) -> None:
+    validator = pytest.importorskip("openapi_spec_validator", reason="openapi-spec-validator is not installed")
+    validator.validate(client.get("/openapi.json").json())
+
+
+def test_openapi_documents_every_route_and_answer(client: TestClient) -> None:
     spec = client.get("/openapi.json").json()
-    assert "JobCreate" in spec["components"]["schemas"] and "Problem" in spec["components"]["schemas"]
+    schemas = spec["components"]["schemas"]
+    assert {"JobCreate", "Problem", "Job", "JobPage", "ReconstructionMetrics", "Readiness"} <= set(schemas)
     create = spec["paths"]["/jobs"]["post"]
     assert set(create["requestBody"]["content"]) == {"multipart/form-data", "application/json"}
-    for path, methods in spec["paths"].items():
-        if path.startswith("/jobs"):
-            for op in methods.values():
-                assert {"404", "422"} <= set(op["responses"]), f"{path} lacks problem responses"
+    assert {"Idempotency-Key"} <= {p["name"] for p in create["parameters"]}
+    assert {"200", "201", "202"} <= set(create["responses"])
+
+    from service.api.routes import events, jobs, results, system
+
+    served = {
+        (method, route.path.replace(":path}", "}"))
+        for module in (system, jobs, results, events)
+        for route in module.router.routes
+        for method in route.methods
+    }
+    documented = {(m.upper(), p) for p, ops in spec["paths"].items() for m in ops}
+    assert served == documented
+    operation_ids = [op["operationId"] for ops in spec["paths"].values() for op in ops.values()]
+    assert len(operation_ids) == len(set(operation_ids))
+    problem = {PROBLEM_MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}}
+    for path, ops in spec["paths"].items():
+        for method, op in ops.items():
+            where = f"{method.upper()} {path}"
+            responses = op["responses"]
+            assert op.get("summary"), f"{where} has no summary"
+            success = [code for code in responses if code.startswith("2")]
+            assert success, f"{where} documents no success"
+            for code in success:
+                assert code == "204" or responses[code].get("content"), f"{where} {code} has no body documented"
+            assert "500" in responses, f"{where} does not document the 500 problem"
+            for code, answer in responses.items():
+                if int(code) >= 400 and not (path == "/readyz" and code == "503"):
+                    assert answer["content"] == problem, f"{where} {code} is not a problem-details body"
+            if path.startswith("/jobs"):
+                assert {"401", "404", "422"} <= set(responses), f"{where} lacks problem responses"
+    for path in ("/jobs/{job_id}/pointcloud", "/jobs/{job_id}/depth/{view_id}", "/jobs/{job_id}/artifacts/{name}"):
+        responses = spec["paths"][path]["get"]["responses"]
+        assert {"200", "206", "304", "307", "416", "502"} <= set(responses), path
+        assert "application/octet-stream" in responses["206"]["content"]
+    readyz = spec["paths"]["/readyz"]["get"]["responses"]
+    assert readyz["503"]["content"]["application/json"]["schema"]["$ref"].endswith("/Readiness")
+    assert spec["paths"]["/metrics"]["get"]["responses"]["200"]["content"]
 
 
-def test_readiness_reports_a_broken_queue(client: TestClient, fake_queue: FakeQueue) -> None:
+def test_readiness_reports_a_broken_broker(client: TestClient, fake_queue: FakeQueue) -> None:
     fake_queue.broken = True
     response = client.get("/readyz")
-    assert response.status_code == 503 and response.json()["checks"]["queue"]["ok"] is False
+    body = response.json()
+    assert response.status_code == 503 and body["status"] == "not ready"
+    assert body["checks"]["broker"] == {
+        "ok": False,
+        "detail": "fake executor: Unavailable: the fake queue is broken (test setting)",
+    }
+    assert body["checks"]["database"]["ok"] and body["checks"]["storage"]["ok"]
+
+
+def test_readiness_reports_a_broken_storage(client: TestClient, services) -> None:
+    root = Path(services.storage.url.removeprefix("file://"))
+    shutil.rmtree(root)
+    root.write_text("not a folder any more")  # the local store cannot open anything under it
+    response = client.get("/readyz")
+    checks = response.json()["checks"]
+    assert response.status_code == 503 and not checks["storage"]["ok"] and checks["database"]["ok"]
+    assert checks["storage"]["detail"].startswith("file object storage: StorageError: ")
+    assert "\n" not in checks["storage"]["detail"]
+
+
+def test_readiness_reports_an_unreachable_database(services, tmp_path: Path) -> None:
+    down = Database(f"postgresql+psycopg2://nr2:s3cret@127.0.0.1:{free_port()}/nr2")  # nothing listens there
+    broken = replace(services, db=down)
+    try:
+        with TestClient(create_app(services=broken, maintenance=False), client=LOCAL_CLIENT) as client:
+            response = client.get("/readyz")
+    finally:
+        down.dispose()
+    checks = response.json()["checks"]
+    assert response.status_code == 503 and not checks["database"]["ok"] and checks["storage"]["ok"]
+    assert checks["database"]["detail"].startswith("postgresql database: OperationalError")
+    assert "s3cret" not in response.text
+
+
+def test_readiness_hides_the_broker_password(services) -> None:
+    url = f"redis://:s3cret@127.0.0.1:{free_port()}/0"  # nothing listens there
+    queue = CeleryQueue(make_celery(services.settings.model_copy(update={"broker_url": url})), "nr2-none", url)
+    try:
+        app = create_app(services=replace(services, queue=queue), maintenance=False)
+        with TestClient(app, client=LOCAL_CLIENT) as client:
+            response = client.get("/readyz")
+    finally:
+        queue.close()
+    broker = response.json()["checks"]["broker"]
+    assert response.status_code == 503 and not broker["ok"]
+    assert broker["detail"].startswith("celery broker redis://:***@127.0.0.1:") and "s3cret" not in response.text
 
 
 def test_enqueue_failure_leaves_a_queued_job_for_the_reconciler(
@@ -285,6 +451,18 @@ def test_view_subset(client: TestClient, scene: Path, run_queued, tmp_path: Path
     missing = client.get(f"/jobs/{job.id}/depth/3")
     assert missing.status_code == 404 and "has no depth map of view 3" in missing.json()["detail"]
     assert client.get(f"/jobs/{job.id}/depth/1").status_code == 200
+
+
+@pytest.mark.parametrize("fusion", ["d2hc", "fixed"])
+def test_every_fusion_mode_runs_as_a_job(client: TestClient, scene_zip: bytes, run_queued, fusion: str) -> None:
+    job = create_and_run(client, scene_zip, run_queued, PARAMS | {"fusion": fusion})
+    assert job.status == JobStatus.succeeded, job.error
+    assert job.params.fusion == fusion
+    metrics = ReconstructionMetrics.model_validate(client.get(f"/jobs/{job.id}/metrics").json())
+    assert metrics.fusion is not None and metrics.fusion.mode == fusion
+    cloud = client.get(f"/jobs/{job.id}/pointcloud")
+    assert cloud.status_code == 200 and cloud.content.startswith(b"ply")
+    assert f"element vertex {metrics.scene.points}".encode() in cloud.content[:400]
 
 
 def test_the_api_on_sqlite_and_postgresql(database_url: str, tmp_path: Path, scene_zip: bytes, engine) -> None:

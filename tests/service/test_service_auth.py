@@ -22,6 +22,7 @@ def test_no_key_means_local_clients_only(client: TestClient, remote: TestClient)
     assert client.post("/jobs", json={}).status_code == 201
     refused = remote.post("/jobs", json={})
     assert refused.status_code == 401 and "only serves clients on its own machine" in refused.json()["detail"]
+    assert remote.get("/options").status_code == 401 and client.get("/options").status_code == 200
     assert refused.headers["www-authenticate"].startswith("ApiKey")
     assert remote.get("/healthz").status_code == 200 and remote.get("/readyz").status_code == 200
 
@@ -43,9 +44,12 @@ def test_once_a_key_exists_every_request_needs_one(services: Services, client: T
     services.keys.revoke(row.id)
     revoked = remote.get("/jobs", headers={"X-API-Key": secret})
     assert revoked.status_code == 401 and "revoked" in revoked.json()["detail"]
-    # Health checks stay open; metrics need a key.
-    assert remote.get("/healthz").status_code == 200
+    # Health checks stay open for probes; everything else needs a key.
+    assert remote.get("/healthz").status_code == 200 and remote.get("/readyz").status_code == 200
     assert remote.get("/metrics").status_code == 401
+    assert client.get("/options").status_code == 401
+    _, other = services.keys.create("other")
+    assert remote.get("/options", headers={"X-API-Key": other}).json()["limits"]["max_views"] == 8
 
 
 def test_public_metrics_setting(services: Services, settings: Settings) -> None:

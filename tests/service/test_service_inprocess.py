@@ -25,17 +25,21 @@ def test_in_process_executor_runs_jobs(tmp_path: Path, tiny_checkpoint: Path) ->
         assert client.get("/options").json()["queue"] == "inprocess"
         ids = [upload(client, archive, PARAMS).json()["id"] for _ in range(2)]
         seen: list[float] = []
+        etas: list[float | None] = []
 
         def done() -> bool:
             jobs = [client.get(f"/jobs/{i}").json() for i in ids]
             seen.append(jobs[0]["percent"])
+            etas.extend(j["eta_seconds"] for j in jobs if j["status"] == "running" and 1 <= j["views_done"] < 3)
             return all(j["status"] in ("succeeded", "failed") for j in jobs)
 
         wait_until(done, timeout=120, interval=0.02)
         for job_id in ids:
             job = client.get(f"/jobs/{job_id}").json()
             assert job["status"] == "succeeded", job["error"]
+            assert job["eta_seconds"] == 0.0 and job["timings"]["mean_view_seconds"] > 0
         assert seen == sorted(seen), "percent went down"
+        assert etas and all(eta is not None and eta >= 0 for eta in etas), "no ETA once a view was measured"
         wait_until(services.queue.idle, timeout=10)
 
 

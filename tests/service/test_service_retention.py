@@ -8,10 +8,12 @@ import time
 from datetime import UTC, datetime, timedelta
 
 from fastapi.testclient import TestClient
-from svc_helpers import upload
+from svc_helpers import LOCAL_CLIENT, make_settings, upload, wait_until
 
 from api_schemas.jobs import JobStatus
-from service.context import Services
+from service.api.app import create_app
+from service.context import Services, build_services
+from service.queues import FakeQueue
 from service.reconcile import cleanup, reconcile
 from worker.pipeline import WorkerContext, run_job
 
@@ -85,3 +87,28 @@ def test_reconcile_requeues_a_job_whose_worker_vanished(
     report = reconcile(services)
     assert report.requeued == [job_id] and report.enqueued == [job_id] and list(fake_queue.pending) == [job_id]
     assert client.get(f"/jobs/{job_id}").json()["status"] == "queued"
+
+
+def test_the_api_process_cleans_up_on_its_own(tmp_path, scene_zip: bytes, engine) -> None:
+    """The maintenance thread of the API applies retention without anyone calling it."""
+    settings = make_settings(tmp_path, reconcile_seconds=0.2, retention_seconds=1.5, upload_ttl_seconds=1.5)
+    services = build_services(settings, queue=FakeQueue())
+    ctx = WorkerContext(settings, services.store, services.storage, engine, worker_id="w:1")
+    try:
+        with TestClient(create_app(services=services, maintenance=True), client=LOCAL_CLIENT) as client:
+            finished = upload(client, scene_zip, PARAMS).json()["id"]
+            assert run_job(finished, ctx) == JobStatus.succeeded
+            abandoned = client.post("/jobs", json={}).json()["id"]
+            assert client.put(f"/jobs/{abandoned}/files/pair.txt", content=b"1\n0\n0\n").status_code == 201
+            expires = {j: client.get(f"/jobs/{j}").json()["expires_at"] for j in (finished, abandoned)}
+            assert all(expires.values()), expires
+            assert services.storage.list(f"jobs/{finished}/") and services.storage.list(f"jobs/{abandoned}/")
+
+            def gone() -> bool:
+                return all(client.get(f"/jobs/{j}").status_code == 404 for j in (finished, abandoned))
+
+            wait_until(gone, timeout=30, interval=0.1)
+            assert services.storage.list("") == []
+            assert not services.store.exists(finished) and not services.store.exists(abandoned)
+    finally:
+        services.close()

@@ -109,6 +109,8 @@ def test_real_stack_end_to_end_and_a_killed_worker(stack, tmp_path: Path) -> Non
     percents = [p["percent"] for p in progress]
     assert percents == sorted(percents) and percents[-1] == 100.0
     assert {p["views_done"] for p in progress} >= {8}
+    measuring = [p for p in progress if p["status"] == "running" and 1 <= p["views_done"] < 8]
+    assert measuring and all(p["eta_seconds"] is not None for p in measuring), "no ETA from the measured views"
     job = client.get(f"/jobs/{job_id}").json()
     assert (job["status"], job["attempts"], job["views_done"]) == ("succeeded", 1, 8)
     artifacts = {a["name"]: a for a in client.get(f"/jobs/{job_id}/artifacts").json()["items"]}
@@ -154,3 +156,29 @@ def test_real_stack_end_to_end_and_a_killed_worker(stack, tmp_path: Path) -> Non
     assert "points.ply" in artifacts
     cloud = fetch(client, f"/jobs/{job_id}/pointcloud")
     assert cloud.startswith(b"ply") and hashlib.sha256(cloud).hexdigest() == artifacts["points.ply"]["sha256"]
+
+
+def test_celery_queue_length_is_read_from_redis(settings: Settings) -> None:
+    """``nr2_queue_length`` with Celery: the messages waiting in the Redis list of the queue."""
+    if not redis_available():
+        pytest.skip(f"Redis is not reachable at {REDIS_URL}")
+    import redis
+
+    from service.context import build_services
+    from worker.celery_app import make_celery
+
+    name = unique_queue()
+    celery_settings = settings.model_copy(update={"broker_url": REDIS_URL, "celery_queue": name})
+    queue = CeleryQueue(make_celery(celery_settings), name, REDIS_URL)
+    services = build_services(celery_settings, queue=queue)
+    try:
+        assert queue.length() == 0
+        queue.enqueue("0" * 32)
+        queue.enqueue("1" * 32, delay_seconds=30)  # a delayed job waits in the same list
+        assert queue.length() == 2
+        with TestClient(create_app(services=services, maintenance=False), client=LOCAL_CLIENT) as client:
+            assert "nr2_queue_length 2.0" in client.get("/metrics").text
+            assert client.get("/readyz").json()["checks"]["broker"]["ok"]
+    finally:
+        redis.Redis.from_url(REDIS_URL).delete(name)
+        services.close()

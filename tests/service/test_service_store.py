@@ -3,11 +3,13 @@ attempts, idempotency keys and API keys."""
 
 from __future__ import annotations
 
+import hashlib
 from datetime import UTC, datetime, timedelta
 
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
+from sqlalchemy import text
 
 from api_schemas.jobs import JobStage, JobStatus
 from service.errors import Conflict, IdempotencyMismatch, InvalidUpload, NotFound, PayloadTooLarge, Unauthorized
@@ -116,6 +118,55 @@ def test_percent_never_goes_down(store: JobStore) -> None:
     high = store.set_stage("j1", "w1", JobStage.fusion, 0.5).percent
     low = store.set_stage("j1", "w1", JobStage.depth, 0.0).percent
     assert low == high == pytest.approx(90.0)
+
+
+def test_eta_from_the_measured_view_times(store: JobStore, clock: Clock) -> None:
+    from service.jobs import job_view
+
+    def eta(job_id: str = "j1", after: float = 0.0) -> float | None:
+        when = clock.now + timedelta(seconds=after)
+        return job_view(store.get(job_id), store.fusion_seconds_per_view(), now=when).eta_seconds
+
+    # An earlier job of 3 views needed 3 + 1.5 + 1.5 s after its depth maps: 2 s per view.
+    committed_job(store, "old")
+    store.claim("old", "w0", max_attempts=3, stale_after_seconds=10)
+    store.finish(
+        "old", "w0", JobStatus.succeeded, retention_seconds=100, fusion_seconds=3.0, metrics_seconds=1.5,
+        store_seconds=1.5,
+    )  # fmt: skip
+    assert store.fusion_seconds_per_view() == pytest.approx(2.0)
+    assert eta("old") == 0.0
+
+    committed_job(store, "j1", views=3)
+    assert eta() is None  # queued
+    store.claim("j1", "w1", max_attempts=3, stale_after_seconds=10)
+    assert eta() is None  # running, no view measured yet
+    clock.advance(30)
+    store.record_view("j1", "w1", view_id=0, seconds=4.0, attempt=1, artifacts=[])
+    # 2 views left at 4 s, plus 2 s per view for fusion, metrics and store.
+    assert eta() == pytest.approx(2 * 4.0 + 3 * 2.0)
+    assert eta(after=1.5) == pytest.approx(2 * 4.0 - 1.5 + 6.0)  # counts down while a view runs
+    assert eta(after=60) == pytest.approx(1 * 4.0 + 6.0)  # never below the views not started
+    clock.advance(2)
+    store.record_view("j1", "w1", view_id=1, seconds=2.0, attempt=1, artifacts=[])
+    assert eta() == pytest.approx(1 * 3.0 + 6.0)  # the mean of the measured views
+    store.record_view("j1", "w1", view_id=2, seconds=3.0, attempt=1, artifacts=[])
+    assert eta(after=5) == pytest.approx(6.0)
+    store.set_stage("j1", "w1", JobStage.fusion)
+    assert eta() == pytest.approx(6.0)
+    store.finish("j1", "w1", JobStatus.succeeded, retention_seconds=100)
+    assert eta() == 0.0
+
+
+def test_eta_is_unknown_without_finished_jobs_after_the_depth_stage(store: JobStore) -> None:
+    from service.jobs import job_view
+
+    committed_job(store, "j1", views=2)
+    store.claim("j1", "w1", max_attempts=3, stale_after_seconds=10)
+    store.record_view("j1", "w1", view_id=0, seconds=5.0, attempt=1, artifacts=[])
+    assert job_view(store.get("j1"), None, now=store.get("j1").updated_at).eta_seconds == pytest.approx(5.0)
+    store.set_stage("j1", "w1", JobStage.fusion)
+    assert job_view(store.get("j1"), None).eta_seconds is None
 
 
 def test_claim_guard_makes_a_second_delivery_harmless(store: JobStore, clock: Clock) -> None:
@@ -238,6 +289,12 @@ def test_api_keys_are_stored_hashed(db: Database, clock: Clock) -> None:
     assert not keys.any_exist()
     row, secret = keys.create("ci")
     assert secret.startswith(f"nr2_{row.id}_") and secret.split("_", 2)[2] not in row.secret_sha256
+    # What the database holds: the SHA-256 of the secret, and the secret nowhere.
+    with db.read() as session:
+        stored = [tuple(r) for r in session.execute(text("SELECT * FROM api_keys")).all()]
+    assert row.secret_sha256 == hashlib.sha256(secret.split("_", 2)[2].encode()).hexdigest()
+    assert len(stored) == 1 and row.secret_sha256 in stored[0]
+    assert not any(secret.split("_", 2)[2] in str(value) for value in stored[0])
     assert keys.any_exist() and keys.verify(secret).id == row.id
     with pytest.raises(Unauthorized, match="not valid"):
         keys.verify(secret[:-2] + "xx")

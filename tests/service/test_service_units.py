@@ -131,6 +131,21 @@ def test_settings_from_the_environment(monkeypatch: pytest.MonkeyPatch, tmp_path
         Settings(max_file_bytes=10, max_upload_bytes=5)
 
 
+@pytest.mark.parametrize(
+    ("url", "shown"),
+    [
+        ("redis://:s3cret@redis:6379/0", "redis://:***@redis:6379/0"),
+        ("redis://nr2:s3cret@10.0.0.5:6379/1", "redis://nr2:***@10.0.0.5:6379/1"),
+        ("redis://127.0.0.1:6379/0", "redis://127.0.0.1:6379/0"),
+        ("rediss://user@host:6380/0", "rediss://user@host:6380/0"),
+    ],
+)
+def test_urls_are_shown_without_their_password(url: str, shown: str) -> None:
+    from service.settings import redacted_url
+
+    assert redacted_url(url) == shown
+
+
 def test_celery_is_configured_for_long_jobs(tmp_path) -> None:
     from worker.celery_app import celery_config, make_celery
 

@@ -87,6 +87,30 @@ def test_running_a_job_twice_changes_nothing(services: Services, job_id: str, wo
     assert not (worker_ctx.work_dir / job_id).exists()
 
 
+def test_the_model_is_loaded_once_per_worker_process(
+    client, scene_zip: bytes, fake_queue: FakeQueue, worker_ctx: WorkerContext, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import mvs.pipeline
+
+    loads: list[object] = []
+    real = mvs.pipeline.load_engine_model
+
+    def counting(checkpoint):  # the real loader, counted
+        loads.append(checkpoint)
+        return real(checkpoint)
+
+    monkeypatch.setattr(mvs.pipeline, "load_engine_model", counting)
+    assert not worker_ctx.engine.loaded
+    ids = [upload(client, scene_zip, PARAMS).json()["id"] for _ in range(2)]
+    fake_queue.pending.clear()
+    model = None
+    for job_id in ids:
+        assert run_job(job_id, worker_ctx) == JobStatus.succeeded
+        model = model or worker_ctx.engine.model()
+        assert worker_ctx.engine.model() is model
+    assert len(loads) == 1
+
+
 def test_resumed_job_skips_the_views_already_stored(services: Services, job_id: str, tiny_checkpoint: Path) -> None:
     first = Recording(after=1, action=die)
     with pytest.raises(WorkerDied):
@@ -192,11 +216,24 @@ def test_cancel_is_checked_between_views(services: Services, job_id: str, tiny_c
     assert job.status == JobStatus.canceled and recording.computed == [0, 1] and job.views_done == 2
 
 
-def test_api_parameters_map_onto_the_engine() -> None:
-    from mvs.pipeline import FUSION_MODES
+def test_fusion_modes_have_one_list() -> None:
+    """The API's fusion modes are the engine's: each one the API accepts, the engine runs."""
+    from typing import get_args
 
-    for fusion in ("nr2", "d2hc", "fixed"):
-        assert fusion in FUSION_MODES
+    from api_schemas.jobs import FUSION_MODES, FusionMode
+    from api_schemas.metrics import FusionSettings
+    from mvs import fusion, pipeline
+
+    assert FUSION_MODES == ("nr2", "d2hc", "fixed") == get_args(FusionMode)
+    assert FUSION_MODES == tuple(fusion.FUSION_MODES) == get_args(fusion.FusionMode) == tuple(pipeline.FUSION_MODES)
+    assert get_args(FusionSettings.model_fields["mode"].annotation) == FUSION_MODES
+    assert JobParams.model_json_schema()["properties"]["fusion"]["enum"] == list(FUSION_MODES)
+
+
+def test_api_parameters_map_onto_the_engine() -> None:
+    from api_schemas.jobs import FUSION_MODES
+
+    for fusion in FUSION_MODES:
         for precision in ("auto", "fp32", "bf16", "fp16"):
             params = JobParams(fusion=fusion, precision=precision, views=[2, 0], num_depth=8, max_dim=64, num_src=10)
             engine = to_reconstruct_params(params, "cpu")

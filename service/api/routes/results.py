@@ -12,8 +12,8 @@ from api_schemas.jobs import ArtifactList, DepthFormat, LogPage
 from api_schemas.metrics import ReconstructionMetrics
 from service import jobs
 from service.api.deps import OwnerDep, ServicesDep
-from service.api.downloads import artifact_response
-from service.api.problems import PROBLEM_RESPONSES
+from service.api.downloads import artifact_response, bytes_response, is_cached
+from service.api.problems import PROBLEM_RESPONSES, problem_response
 from service.artifacts import array_to_npy, array_to_png16, pfm_to_array
 from service.errors import StorageError
 
@@ -22,13 +22,17 @@ router = APIRouter(prefix="/jobs/{job_id}", tags=["results"], responses=PROBLEM_
 ViewId = Annotated[int, Path(ge=0, description="The view id (the number in its file names).")]
 Format = Annotated[DepthFormat, Query(description="pfm (as stored), npy (float32 array) or png (16-bit).")]
 
-BINARY = {"description": "The file (or the requested byte range).", "content": {"application/octet-stream": {}}}
+BINARY_SCHEMA = {"schema": {"type": "string", "format": "binary"}}
+BINARY = {"description": "The file.", "content": {"application/octet-stream": BINARY_SCHEMA}}
 DOWNLOAD_RESPONSES = {
     200: BINARY,
-    206: {"description": "A byte range (Range header)."},
+    206: {
+        "description": "The byte range the Range header asked for (Content-Range says which).",
+        "content": {"application/octet-stream": BINARY_SCHEMA},
+    },
     304: {"description": "Not modified (If-None-Match matched the ETag)."},
     307: {"description": "Redirect to a presigned URL of the object storage (S3)."},
-    416: PROBLEM_RESPONSES[413] | {"description": "The range lies outside the file."},
+    416: problem_response("The range lies outside the file."),
 }
 
 
@@ -36,7 +40,7 @@ DOWNLOAD_RESPONSES = {
     "/pointcloud",
     summary="The fused point cloud (binary PLY)",
     response_class=Response,
-    responses=DOWNLOAD_RESPONSES | {200: {"content": {"application/octet-stream": {}}, "description": "PLY"}},
+    responses=DOWNLOAD_RESPONSES | {200: BINARY | {"description": "The cloud as binary little-endian PLY."}},
 )
 def pointcloud(job_id: str, request: Request, services: ServicesDep, owner: OwnerDep) -> Response:
     artifact = jobs.find_artifact(services, owner, job_id, "points.ply", "point cloud")
@@ -51,14 +55,18 @@ async def _view_map(
     stem = f"{job_id}_{kind}_{view_id:08d}"
     if fmt == "pfm":
         return artifact_response(request, services, artifact, "application/octet-stream", f"{stem}.pfm")
+    # A conversion is a function of the stored map: its tag is the map's SHA-256 and the format.
+    etag = f'"{artifact.sha256}.{fmt}"'
+    headers = {"Content-Disposition": f'attachment; filename="{stem}.{fmt}"', "X-Source-SHA256": artifact.sha256}
+    if is_cached(request, etag):
+        return Response(status_code=304, headers=headers | {"ETag": etag})
     data = await to_thread.run_sync(jobs.read_artifact, services, artifact)
     values = await to_thread.run_sync(pfm_to_array, data)
-    disposition = {"Content-Disposition": f'attachment; filename="{stem}.{fmt}"', "X-Source-SHA256": artifact.sha256}
     if fmt == "npy":
-        return Response(array_to_npy(values), media_type="application/octet-stream", headers=disposition)
+        return bytes_response(request, array_to_npy(values), "application/octet-stream", etag, headers)
     png, lo, hi = await to_thread.run_sync(array_to_png16, values)
-    headers = disposition | {"X-Value-Min": repr(lo), "X-Value-Max": repr(hi)}
-    return Response(png, media_type="image/png", headers=headers)
+    headers |= {"X-Value-Min": repr(lo), "X-Value-Max": repr(hi)}
+    return bytes_response(request, png, "image/png", etag, headers)
 
 
 @router.get(
@@ -68,7 +76,7 @@ async def _view_map(
     responses=DOWNLOAD_RESPONSES
     | {
         200: {
-            "content": {"application/octet-stream": {}, "image/png": {}},
+            "content": {"application/octet-stream": BINARY_SCHEMA, "image/png": BINARY_SCHEMA},
             "description": "PFM, NPY or 16-bit PNG (X-Value-Min/Max undo the scale)",
         }
     },
@@ -84,7 +92,12 @@ async def depth(
     summary="Confidence map of a view (max probability, 0..1)",
     response_class=Response,
     responses=DOWNLOAD_RESPONSES
-    | {200: {"content": {"application/octet-stream": {}, "image/png": {}}, "description": "PFM, NPY or 16-bit PNG"}},
+    | {
+        200: {
+            "content": {"application/octet-stream": BINARY_SCHEMA, "image/png": BINARY_SCHEMA},
+            "description": "PFM, NPY or 16-bit PNG (X-Value-Min/Max undo the scale)",
+        }
+    },
 )
 async def confidence(
     job_id: str, view_id: ViewId, request: Request, services: ServicesDep, owner: OwnerDep, format: Format = "pfm"
@@ -111,7 +124,14 @@ def artifacts(job_id: str, services: ServicesDep, owner: OwnerDep) -> ArtifactLi
     "/artifacts/{name:path}",
     summary="Download any stored result by name (e.g. previews/00000000_depth.png)",
     response_class=Response,
-    responses=DOWNLOAD_RESPONSES,
+    responses=DOWNLOAD_RESPONSES
+    | {
+        200: {
+            "description": "The file: PNG previews, JSON metrics, text cameras, binary maps and clouds.",
+            "content": {t: BINARY_SCHEMA for t in ("application/octet-stream", "image/png", "application/json")}
+            | {"text/plain": {"schema": {"type": "string"}}},
+        }
+    },
 )
 def artifact(job_id: str, name: str, request: Request, services: ServicesDep, owner: OwnerDep) -> Response:
     row = jobs.find_artifact(services, owner, job_id, name, f"result {name!r}")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from typing import Annotated
+from urllib.parse import urlsplit
 
 from fastapi import APIRouter, Depends, Request, Response
 from fastapi.responses import JSONResponse
@@ -12,8 +13,9 @@ import mvs
 from api_schemas.health import Check, Health, Readiness
 from api_schemas.jobs import JobOptions, JobParams
 from api_schemas.jobs import UploadLimits as UploadLimitsOut
-from service.api.deps import ServicesDep, get_metrics_owner
+from service.api.deps import OwnerDep, ServicesDep, get_metrics_owner
 from service.api.problems import PROBLEM_RESPONSES
+from service.queues import CeleryQueue
 
 router = APIRouter(tags=["system"])
 
@@ -26,21 +28,28 @@ def healthz() -> Health:
 @router.get(
     "/readyz",
     response_model=Readiness,
-    summary="Database, object storage and queue answer",
+    summary="Database, object storage and broker answer",
+    description="`database`: the job store answers a query; `storage`: the object storage answers a "
+    "lookup; `broker`: the queue can take jobs (Redis for Celery; the in-process executor is running). "
+    "503 with the same body when one of them does not, its `detail` saying why.",
     responses={503: {"model": Readiness, "description": "A dependency does not answer."}},
 )
 def readyz(services: ServicesDep) -> Response:
+    db_backend = "sqlite" if services.db.is_sqlite else services.db.engine.dialect.name
+    queue = services.queue
+    broker = f"celery broker {queue.broker_name}" if isinstance(queue, CeleryQueue) else f"{queue.kind} executor"
     checks: dict[str, Check] = {}
-    for name, probe in (
-        ("database", services.db.ping),
-        ("storage", services.storage.ping),
-        ("queue", services.queue.ping),
+    for name, probe, what in (
+        ("database", services.db.ping, f"{db_backend} database"),
+        ("storage", services.storage.ping, f"{urlsplit(services.storage.url).scheme} object storage"),
+        ("broker", queue.ping, broker),
     ):
         try:
             probe()
-            checks[name] = Check(ok=True, detail="ok")
+            checks[name] = Check(ok=True, detail=f"{what} answers")
         except Exception as exc:  # a readiness probe reports any failure, it does not raise
-            checks[name] = Check(ok=False, detail=f"{type(exc).__name__}: {exc}")
+            reason = (str(exc).strip().splitlines() or [""])[0][:500]
+            checks[name] = Check(ok=False, detail=f"{what}: {type(exc).__name__}: {reason}")
     ready = all(c.ok for c in checks.values())
     body = Readiness(status="ready" if ready else "not ready", checks=checks)
     return JSONResponse(body.model_dump(), status_code=200 if ready else 503)
@@ -59,8 +68,13 @@ def metrics(request: Request, _: Annotated[None, Depends(get_metrics_owner)]) ->
     return Response(request.app.state.metrics.render(), media_type=CONTENT_TYPE_LATEST)
 
 
-@router.get("/options", response_model=JobOptions, summary="Job parameters (defaults, schema) and upload limits")
-def options(services: ServicesDep) -> JobOptions:
+@router.get(
+    "/options",
+    response_model=JobOptions,
+    summary="Job parameters (defaults, schema) and upload limits",
+    responses={401: PROBLEM_RESPONSES[401]},
+)
+def options(services: ServicesDep, _: OwnerDep) -> JobOptions:
     s = services.settings
     return JobOptions(
         defaults=JobParams(),
