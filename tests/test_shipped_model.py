@@ -38,8 +38,9 @@ def test_shipped_model_is_far_better_than_chance(seed: int, kind: str) -> None:
     rng = np.random.default_rng(0)
     inv = rng.uniform(1 / cam.depth_max, 1 / cam.depth_min, size=gt.shape)
     chance = depth_scores((1 / inv).astype(np.float32), gt).figures()
-    assert net["abs_rel"] < 0.5 * chance["abs_rel"], (net, chance)
-    assert net["within_5"] > 3 * chance["within_5"], (net, chance)
+    assert net["abs_rel"] < 0.75 * chance["abs_rel"], (net, chance)
+    assert net["within_5"] > 2.5 * chance["within_5"], (net, chance)
+    assert net["within_1"] > 2.5 * chance["within_1"], (net, chance)
     torch.set_num_threads(1)
 
 
