@@ -1,0 +1,32 @@
+"""Per-kind summary of an ``nr2 evaluate --json`` file (mean over scenes, figures in %), as a Markdown table.
+
+Usage: python scripts/eval_by_kind.py docs/eval/heldout_synthetic.json
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections import defaultdict
+
+FIGURES = ("abs_rel", "within_1", "within_2", "within_5")
+
+
+def main() -> None:
+    data = json.load(open(sys.argv[1]))
+    groups: dict[str, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
+    for scene in data["scenes"]:
+        kind = scene["name"].split("_")[0]
+        for method, figures in scene["methods"].items():
+            groups[kind][method].append(figures)
+            groups["all"][method].append(figures)
+    lines = ["| kind | method | scenes | abs rel % | < 1 % | < 2 % | < 5 % |", "|---|---|---|---|---|---|---|"]
+    for kind in sorted(groups, key=lambda k: (k == "all", k)):
+        for method, rows in groups[kind].items():
+            means = [100 * sum(r[f] for r in rows) / len(rows) for f in FIGURES]
+            lines.append(f"| {kind} | {method} | {len(rows)} | " + " | ".join(f"{m:.2f}" for m in means) + " |")
+    sys.stdout.write("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
