@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-GRID = [((160, 128), (128, 256, 512)), ((320, 256), (128, 512)), ((640, 480), (128,))]
+GRID = [((160, 128), (128, 512)), ((320, 256), (128,))]
 PRECISIONS = ("fp32", "bf16")
 
 
@@ -104,7 +104,9 @@ def main() -> None:
         f"Machine: {cpu}, {os.cpu_count()} cores, torch {torch.__version__} ({torch.get_num_threads()} threads), "
         f"Python {platform.python_version()}; {args.views} views per reference (1 + {args.views - 1} sources); "
         f"date {time.strftime('%Y-%m-%d')}.",
-        "Command: `.venv/bin/python benchmarks/depth_benchmark.py --out docs/benchmarks.md`.",
+        "Command: `OMP_NUM_THREADS=1 .venv/bin/python benchmarks/depth_benchmark.py --out docs/benchmarks.md`",
+        "(one thread: on a 2-core machine shared with other work, two OpenMP threads that lose their core to",
+        "another process make every parallel region wait; measured here, that made a view 30x slower).",
         "s / view = wall time of one reference view; CPU s = process CPU time of it (all threads), which is",
         "less sensitive to other load on a shared machine. Peak = peak resident memory of the process",
         "(ru_maxrss); added = peak minus the resident memory just before the view (network and cached image",
@@ -124,6 +126,16 @@ def main() -> None:
                 lines.append(f"- {size} {p}: peak {a:.0f} MiB at D=128, {b:.0f} MiB at D=512 "
                              f"({100 * (b - a) / a:+.1f} %); added {sel[128]['added_mib']:.0f} vs "
                              f"{sel[512]['added_mib']:.0f} MiB")
+    lines += [
+        "",
+        "## Reduced precision (bf16 autocast on CPU; fp16/bf16 on CUDA)",
+        "",
+        "Stated tolerance against fp32, checked with the shipped model by",
+        "`tests/test_shipped_model.py::test_bf16_depth_stays_within_the_stated_tolerance_of_fp32`: confidence",
+        "within 0.02 everywhere, median relative depth difference below 0.1 %, at least 75 % of the pixels within",
+        "1 % (the others are pixels whose two best planes are nearly tied and flip), and the mean relative",
+        "error against the ground truth within 5 % of the fp32 one (+ 0.01).",
+    ]
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:
