@@ -160,8 +160,8 @@ def metrics_lines(metrics: ReconstructionMetrics) -> list[str]:
         p = metrics.points
         accuracy = f"{p.accuracy:.4g}" if p.accuracy is not None else "n/a"
         lines.append(
-            f"cloud vs ground truth: accuracy {accuracy}, completeness {p.completeness:.4g}, "
-            f"F-score {p.fscore:.3f} at tau {p.tau:.4g}"
+            f"cloud vs ground truth: precision {p.precision:.1%}, recall {p.recall:.1%}, F-score {p.fscore:.3f} "
+            f"at tau {p.tau:.4g}; accuracy {accuracy}, completeness {p.completeness:.4g}"
         )
     return lines
 
