@@ -60,13 +60,18 @@ def make_queue(settings: Settings, store: JobStore, storage: ObjectStorage, engi
         from worker.celery_app import make_celery
 
         return CeleryQueue(make_celery(settings), settings.celery_queue, settings.broker_url)
-    from worker.engine import Engine
+    from worker.engine import Engine, threads_per_job
     from worker.pipeline import WorkerContext, make_runner
 
     context = WorkerContext(
         settings=settings,
         store=store,
         storage=storage,
-        engine=engine or Engine(settings.checkpoint, settings.device),
+        engine=engine
+        or Engine(
+            settings.checkpoint,
+            settings.device,
+            threads=threads_per_job(settings.torch_threads, settings.inprocess_workers),
+        ),
     )
     return InProcessQueue(make_runner(lambda: context), workers=settings.inprocess_workers)

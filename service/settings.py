@@ -78,6 +78,12 @@ class Settings(BaseSettings):
 
     checkpoint: Path | None = Field(None, description="Network checkpoint; default the shipped one.")
     device: str = Field("auto", description="Worker device: auto, cpu, cuda, cuda:N.")
+    torch_threads: int | None = Field(
+        None,
+        ge=1,
+        description="CPU threads per job; default: CPU cores / jobs at once on this machine (in-process "
+        "workers, or `nr2 worker --concurrency`). Set it for workers started with `celery -A` directly.",
+    )
 
     max_attempts: int = Field(3, ge=1, le=20, description="Starts of a job before it fails for good.")
     heartbeat_seconds: float = Field(15.0, gt=0, description="Interval of a running job's heartbeat.")

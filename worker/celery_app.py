@@ -97,7 +97,7 @@ def worker_context(settings: Settings) -> WorkerContext:
                 settings=settings,
                 store=JobStore(db),
                 storage=ObjectStorage.from_settings(settings),
-                engine=Engine(settings.checkpoint, settings.device),
+                engine=Engine(settings.checkpoint, settings.device, threads=settings.torch_threads),
             ),
         )
     return _context[1]

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -36,12 +37,26 @@ def to_reconstruct_params(params: JobParams, device: str) -> ReconstructParams:
     )
 
 
+def threads_per_job(configured: int | None, jobs_at_once: int) -> int:
+    """CPU threads for each job: the configured number, else the cores shared out among parallel jobs.
+
+    More OpenMP threads than free cores is far worse than too few: a thread that loses its core makes
+    every parallel region of the others wait (measured on a 2-core machine: a view 30 times slower).
+    """
+    if configured is not None:
+        return configured
+    return max(1, (os.cpu_count() or 1) // max(1, jobs_at_once))
+
+
 class Engine:
     """Loads the checkpoint on first use (in the worker process, after any fork) and keeps it."""
 
-    def __init__(self, checkpoint: Path | None, device: str, reconstruct: Reconstruct | None = None) -> None:
+    def __init__(
+        self, checkpoint: Path | None, device: str, reconstruct: Reconstruct | None = None, threads: int | None = None
+    ) -> None:
         self.checkpoint = checkpoint
         self.device = device
+        self.threads = threads
         self._reconstruct = reconstruct
         self._model: Any = None
         self._lock = threading.Lock()
@@ -60,6 +75,10 @@ class Engine:
             if self._model is None:
                 from mvs.pipeline import load_engine_model
 
+                if self.threads is not None:
+                    import torch
+
+                    torch.set_num_threads(self.threads)
                 self._model = load_engine_model(self.checkpoint)
             return self._model
 

@@ -91,8 +91,10 @@ def worker_cmd(
 ) -> None:
     """Start a Celery worker for depth jobs (queue NR2_CELERY_QUEUE on NR2_BROKER_URL)."""
     from worker.celery_app import make_celery
+    from worker.engine import threads_per_job
 
     settings = load_settings()
+    settings = settings.model_copy(update={"torch_threads": threads_per_job(settings.torch_threads, concurrency)})
     celery = make_celery(settings)
     info(f"nr2 worker on {redacted_url(settings.broker_url)} queue {settings.celery_queue}, concurrency {concurrency}")
     celery.worker_main(

@@ -175,3 +175,31 @@ def test_docs_hold_the_current_settings_table() -> None:
 
     docs = (Path(__file__).resolve().parents[2] / "docs" / "SERVICE.md").read_text()
     assert settings_markdown() in docs, "docs/SERVICE.md is out of date; paste this table:\n" + settings_markdown()
+
+
+def test_threads_per_job_shares_the_cores(monkeypatch) -> None:
+    import os
+
+    from worker.engine import threads_per_job
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 8)
+    assert threads_per_job(None, 1) == 8
+    assert threads_per_job(None, 3) == 2
+    assert threads_per_job(None, 16) == 1
+    assert threads_per_job(5, 3) == 5
+
+
+def test_engine_applies_its_thread_count(tmp_path) -> None:
+    import torch
+
+    from mvs.model import NR2Config, build_model
+    from mvs.model.checkpoint import save_checkpoint
+    from worker.engine import Engine
+
+    save_checkpoint(tmp_path / "m.pt", build_model(NR2Config(block_size=4)))
+    before = torch.get_num_threads()
+    try:
+        Engine(tmp_path / "m.pt", "cpu", threads=1).model()
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
