@@ -69,17 +69,20 @@ async def _view_map(
     return bytes_response(request, png, "image/png", etag, headers)
 
 
+MAP_RESPONSES = DOWNLOAD_RESPONSES | {
+    200: {
+        "content": {"application/octet-stream": BINARY_SCHEMA, "image/png": BINARY_SCHEMA},
+        "description": "PFM, NPY or 16-bit PNG (X-Value-Min/Max undo the scale)",
+    }
+}
+"""The answers of the per-view map downloads (depth and confidence)."""
+
+
 @router.get(
     "/depth/{view_id}",
     summary="Depth map of a view (metric depth at the processed resolution)",
     response_class=Response,
-    responses=DOWNLOAD_RESPONSES
-    | {
-        200: {
-            "content": {"application/octet-stream": BINARY_SCHEMA, "image/png": BINARY_SCHEMA},
-            "description": "PFM, NPY or 16-bit PNG (X-Value-Min/Max undo the scale)",
-        }
-    },
+    responses=MAP_RESPONSES,
 )
 async def depth(
     job_id: str, view_id: ViewId, request: Request, services: ServicesDep, owner: OwnerDep, format: Format = "pfm"
@@ -91,13 +94,7 @@ async def depth(
     "/confidence/{view_id}",
     summary="Confidence map of a view (max probability, 0..1)",
     response_class=Response,
-    responses=DOWNLOAD_RESPONSES
-    | {
-        200: {
-            "content": {"application/octet-stream": BINARY_SCHEMA, "image/png": BINARY_SCHEMA},
-            "description": "PFM, NPY or 16-bit PNG (X-Value-Min/Max undo the scale)",
-        }
-    },
+    responses=MAP_RESPONSES,
 )
 async def confidence(
     job_id: str, view_id: ViewId, request: Request, services: ServicesDep, owner: OwnerDep, format: Format = "pfm"
