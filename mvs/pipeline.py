@@ -25,6 +25,7 @@ from mvs.errors import ConfigError, MVSError, SceneError
 from mvs.fusion import FUSION_MODES, FusionParams, FusionReport, fuse_depth_dir
 from mvs.inference import DepthEstimator, InferenceOptions
 from mvs.io.cams import write_cam
+from mvs.io.layout import ViewFiles, view_done, view_files
 from mvs.io.pfm import write_pfm
 from mvs.metrics import compute_metrics
 from mvs.model.checkpoint import load_model
@@ -115,21 +116,6 @@ class DepthReport:
         return float(sum(self.view_seconds.values()))
 
 
-def view_paths(out_dir: Path, view_id: int) -> dict[str, Path]:
-    """The files of one view in the output layout."""
-    name = f"{view_id:08d}"
-    return {
-        "depth": out_dir / "depths" / f"{name}.pfm",
-        "confidence": out_dir / "confidence" / f"{name}.pfm",
-        "cam": out_dir / "cams" / f"{name}_cam.txt",
-    }
-
-
-def view_done(out_dir: Path, view_id: int) -> bool:
-    """True when the view's depth, confidence and camera files all exist (they are written atomically)."""
-    return all(p.is_file() for p in view_paths(out_dir, view_id).values())
-
-
 def estimate_depths(
     scene: Scene,
     out_dir: str | os.PathLike,
@@ -139,7 +125,7 @@ def estimate_depths(
     progress: Callable[[ProgressEvent], None] | None = None,
     should_cancel: Callable[[], bool] | None = None,
     skip_existing: bool = True,
-    on_view_written: Callable[[int, dict[str, Path]], None] | None = None,
+    on_view_written: Callable[[int, ViewFiles], None] | None = None,
 ) -> DepthReport:
     """Depth and confidence for the reference views of a loaded scene, written to ``out_dir`` view by view.
 
@@ -181,10 +167,10 @@ def estimate_depths(
             raise Canceled(f"canceled before view {v} ({done} of {total} views done)")
         sources = scene.view(v).source_ids[: params.num_src]
         result = estimator.estimate(v, sources)
-        paths = view_paths(out, v)
-        write_pfm(paths["depth"], result.depth)
-        write_pfm(paths["confidence"], result.confidence)
-        write_cam(paths["cam"], cameras[v], num_depth=params.num_depth)
+        paths = view_files(out, v)
+        write_pfm(paths.depth, result.depth)
+        write_pfm(paths.confidence, result.confidence)
+        write_cam(paths.cam, cameras[v], num_depth=params.num_depth)
         cam = cameras[v]
         write_view_previews(out, v, result.depth, result.confidence, (cam.depth_min, cam.depth_max))
         report.view_seconds[v] = result.seconds

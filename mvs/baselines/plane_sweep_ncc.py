@@ -39,6 +39,7 @@ from mvs.errors import ConfigError, SceneError
 from mvs.geometry import inverse_depth_hypotheses, relative_projection, warp_to_reference
 from mvs.inference import resolve_device
 from mvs.io.cams import Camera, write_cam
+from mvs.io.layout import view_done, view_files
 from mvs.io.pfm import write_pfm
 from mvs.scene import DEFAULT_DIVISOR, Scene, prepare_view
 
@@ -412,12 +413,6 @@ def ncc_views(
         )
 
 
-def _view_files(out: Path, view_id: int) -> tuple[Path, Path, Path]:
-    """The depth, confidence and camera files of a view in the engine's output layout."""
-    name = f"{view_id:08d}"
-    return out / "depths" / f"{name}.pfm", out / "confidence" / f"{name}.pfm", out / "cams" / f"{name}_cam.txt"
-
-
 def ncc_reconstruct(
     scene: Scene,
     out_dir: str | os.PathLike,
@@ -447,7 +442,7 @@ def ncc_reconstruct(
         (out / sub).mkdir(parents=True, exist_ok=True)
     wanted = sorted(scene.views) if views is None else list(views)
     if skip_existing:
-        wanted = [v for v in wanted if not all(p.is_file() for p in _view_files(out, v))]
+        wanted = [v for v in wanted if not view_done(out, v)]
     done = []
     for est in ncc_views(
         scene,
@@ -461,7 +456,7 @@ def ncc_reconstruct(
         refine=refine,
         device=device,
     ):
-        depth_path, confidence_path, cam_path = _view_files(out, est.view_id)
+        depth_path, confidence_path, cam_path = view_files(out, est.view_id)
         write_cam(cam_path, est.camera, num_depth)
         write_pfm(confidence_path, est.confidence)
         write_pfm(depth_path, est.depth)

@@ -31,6 +31,7 @@ from mvs.fusion.dynamic import FusionParams
 from mvs.fusion.fuse import ViewFusionStats, fuse_views
 from mvs.io.cams import Camera, read_cam
 from mvs.io.images import image_size, read_image
+from mvs.io.layout import view_files
 from mvs.io.pfm import read_pfm
 from mvs.io.ply import write_ply
 from mvs.scene import Scene
@@ -59,15 +60,6 @@ class FusionReport:
     params: FusionParams
 
 
-def depth_map_paths(depth_dir: Path, view_id: int) -> tuple[Path, Path, Path]:
-    """The depth, confidence and camera files of a view in a depth folder."""
-    return (
-        depth_dir / "depths" / f"{view_id:08d}.pfm",
-        depth_dir / "confidence" / f"{view_id:08d}.pfm",
-        depth_dir / "cams" / f"{view_id:08d}_cam.txt",
-    )
-
-
 def _read_map(path: Path, what: str) -> np.ndarray:
     """A one-channel PFM as (H, W) float32; SceneError naming the file otherwise."""
     data = read_pfm(path)
@@ -88,7 +80,7 @@ def depth_camera(scene: Scene, depth_dir: Path, view_id: int, size: tuple[int, i
     Returns:
         ``depth_dir/cams/{id:08d}_cam.txt`` when it exists, else the scene camera scaled to ``size``.
     """
-    cam_path = depth_map_paths(depth_dir, view_id)[2]
+    cam_path = view_files(depth_dir, view_id)[2]
     if cam_path.is_file():
         return read_cam(cam_path)
     view = scene.view(view_id)
@@ -120,7 +112,7 @@ def _image_at(scene: Scene, size: tuple[int, int], view_id: int) -> np.ndarray:
 
 def _confidence(depth_dir: Path, size: tuple[int, int], view_id: int) -> np.ndarray:
     """(H, W) float32 confidence map of a view; 1.0 everywhere when it has none."""
-    path = depth_map_paths(depth_dir, view_id)[1]
+    path = view_files(depth_dir, view_id)[1]
     if not path.is_file():
         return np.ones(size, dtype=np.float32)
     conf = _read_map(path, "confidence map")
@@ -149,20 +141,20 @@ def fuse_depth_dir(scene: Scene, depth_dir: str | Path, out_dir: str | Path, par
     """
     start = time.perf_counter()
     depth_dir, out_dir = Path(depth_dir), Path(out_dir)
-    ids = [v for v in scene.view_ids if depth_map_paths(depth_dir, v)[0].is_file()]
+    ids = [v for v in scene.view_ids if view_files(depth_dir, v)[0].is_file()]
     missing = sorted(set(scene.view_ids) - set(ids))
     if not ids:
         raise SceneError(
             f"{depth_dir / 'depths'}: no depth map of any scene view (expected files named {{id:08d}}.pfm "
             f"for views {scene.view_ids[:10]})"
         )
-    maps = {v: _read_map(depth_map_paths(depth_dir, v)[0], "depth map") for v in ids}
+    maps = {v: _read_map(view_files(depth_dir, v)[0], "depth map") for v in ids}
     size = maps[ids[0]].shape
     for v in ids:
         if maps[v].shape != size:
             raise SceneError(
-                f"{depth_map_paths(depth_dir, v)[0]}: depth map is {maps[v].shape[1]}x{maps[v].shape[0]}, but "
-                f"{depth_map_paths(depth_dir, ids[0])[0]} is {size[1]}x{size[0]}; fusion needs one size for all"
+                f"{view_files(depth_dir, v)[0]}: depth map is {maps[v].shape[1]}x{maps[v].shape[0]}, but "
+                f"{view_files(depth_dir, ids[0])[0]} is {size[1]}x{size[0]}; fusion needs one size for all"
             )
     depths = torch.from_numpy(np.stack([maps[v] for v in ids]))
     del maps

@@ -12,8 +12,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from mvs.evaluation import DepthScores, depth_scores, resample_gt
-from mvs.fusion.scene_fusion import depth_camera, depth_map_paths
+from mvs.fusion.scene_fusion import depth_camera
 from mvs.io.images import image_size
+from mvs.io.layout import view_files
 from mvs.io.pfm import read_pfm
 from mvs.scene import Scene
 
@@ -31,7 +32,7 @@ def view_depth_scores(scene: Scene, depth_dir: str | Path, view_id: int) -> Dept
         The scores, or None when the view has no depth map or no ground-truth depth.
     """
     depth_dir = Path(depth_dir)
-    depth_path = depth_map_paths(depth_dir, view_id)[0]
+    depth_path = view_files(depth_dir, view_id)[0]
     gt_path = scene.gt_depth_path(view_id)
     if gt_path is None or not depth_path.is_file():
         return None

@@ -22,7 +22,8 @@ from api_schemas.metrics import (
     ViewMetrics,
 )
 from mvs.evaluation import DepthScores
-from mvs.fusion.scene_fusion import POINTS_FILE, FusionReport, depth_map_paths
+from mvs.fusion.scene_fusion import POINTS_FILE, FusionReport
+from mvs.io.layout import view_files
 from mvs.io.ply import read_ply
 from mvs.metrics.depth import view_depth_scores
 from mvs.metrics.points import PointMetricParams, point_errors
@@ -79,7 +80,7 @@ def compute_metrics(
     out_dir = Path(out_dir)
     depth_dir = Path(depth_dir) if depth_dir is not None else out_dir
     view_seconds = dict(view_seconds or {})
-    with_depth = [v for v in scene.view_ids if depth_map_paths(depth_dir, v)[0].is_file()]
+    with_depth = [v for v in scene.view_ids if view_files(depth_dir, v)[0].is_file()]
     fused = fusion.views if fusion is not None else {}
     ids = sorted(set(with_depth) | set(fused) | set(view_seconds))
 
