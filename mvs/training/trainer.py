@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from mvs.errors import ConfigError
+from mvs.evaluation import DepthScores, depth_scores
 from mvs.inference import autocast, index_to_depth, resolve_device, resolve_precision, sweep_hypotheses
 from mvs.model.checkpoint import save_checkpoint
 from mvs.model.features import standardize_images
@@ -50,27 +51,6 @@ def batch_depths(batch: Batch, num_depth: int, device: torch.device) -> torch.Te
     dmax = batch.depth_range[:, 1].to(device)
     forward = sweep_hypotheses(dmin, dmax, num_depth, "forward")
     return torch.where(batch.backward.to(device).unsqueeze(1), forward.flip(1), forward)
-
-
-def depth_figures(pred: torch.Tensor, gt: torch.Tensor) -> dict[str, float]:
-    """Relative depth error figures over pixels with ground truth.
-
-    Args:
-        pred: (B, H, W) predicted depth. gt: (B, H, W) ground truth (<= 0 = unknown).
-
-    Returns:
-        ``abs_rel`` (mean |pred - gt| / gt) and ``within_1``, ``within_2``, ``within_5`` (shares below 1/2/5 %).
-    """
-    valid = gt > 0
-    if not bool(valid.any()):
-        return {"abs_rel": float("nan"), "within_1": float("nan"), "within_2": float("nan"), "within_5": float("nan")}
-    rel = ((pred - gt).abs() / gt.clamp(min=1e-12))[valid]
-    return {
-        "abs_rel": float(rel.mean()),
-        "within_1": float((rel < 0.01).float().mean()),
-        "within_2": float((rel < 0.02).float().mean()),
-        "within_5": float((rel < 0.05).float().mean()),
-    }
 
 
 class Trainer:
@@ -190,7 +170,7 @@ class Trainer:
         """Depth figures on the held-out validation scenes (seeds >= EVAL_SEED_OFFSET), forward sweep."""
         cfg = self.cfg
         self.model.eval()
-        preds, gts, rows = [], [], []
+        scores, rows = DepthScores(), []
         for i in range(cfg.val_scenes):
             seed = cfg.val_seed + i
             scene = self.val_cache.get(seed)
@@ -200,10 +180,9 @@ class Trainer:
                 logits = self.model(standardize_images(batch.images.to(self.device)),
                                     batch.src_P_ref.to(self.device), depths)
             pred = index_to_depth(logits.float().argmax(1).float(), depths)
-            preds.append(pred.cpu())
-            gts.append(batch.gt_depth)
+            scores = scores + depth_scores(pred[0].cpu().numpy(), batch.gt_depth[0].numpy())
             rows.append((batch.images[0, 0].permute(1, 2, 0).numpy(), batch.gt_depth[0].numpy(), pred[0].cpu().numpy()))
-        figures = depth_figures(torch.cat(preds), torch.cat(gts))
+        figures = scores.figures()
         if figure:
             from mvs.training.figures import validation_figure
 
