@@ -12,7 +12,13 @@ from mvs.errors import CheckpointError, ConfigError
 from mvs.inference import DepthEstimator, InferenceOptions, OnlineWTA, index_to_depth, sweep_hypotheses
 from mvs.io.cams import Camera
 from mvs.model import NR2Config, build_model
-from mvs.model.checkpoint import load_model, save_checkpoint
+from mvs.model.checkpoint import (
+    OUTPUT_NEUTRAL_KEYS,
+    load_model,
+    migrate_optimizer_state,
+    migrate_state_dict,
+    save_checkpoint,
+)
 from mvs.model.features import standardize_images
 from mvs.model.loss import depth_cross_entropy, depth_to_bin
 
@@ -162,6 +168,52 @@ def test_checkpoint_round_trip_and_mismatch(tmp_path) -> None:
         load_model(tmp_path / "junk.pt")
     with pytest.raises(CheckpointError, match="not found"):
         load_model(tmp_path / "missing.pt")
+
+
+def _legacy_model(cfg: NR2Config) -> torch.nn.Module:
+    """The network as it was before the head lost its bias (the layout of earlier checkpoints)."""
+    model = build_model(cfg)
+    old = model.regularizer.head
+    model.regularizer.head = torch.nn.Conv2d(old.in_channels, 1, 3, padding=1)  # same place in module order
+    return model
+
+
+def test_head_bias_is_gone_and_legacy_checkpoints_load_with_the_same_results(tmp_path) -> None:
+    assert "regularizer.head.bias" in OUTPUT_NEUTRAL_KEYS
+    assert "regularizer.head.bias" not in build_model(TINY).state_dict()
+    torch.manual_seed(3)
+    legacy = _legacy_model(TINY).eval()
+    with torch.no_grad():
+        legacy.regularizer.head.bias.fill_(2.5)
+    payload = {"format_version": 1, "config": TINY.to_dict(), "state_dict": legacy.state_dict(), "meta": {}}
+    torch.save(payload, tmp_path / "legacy.pt")
+    model, _ = load_model(tmp_path / "legacy.pt", expected=TINY)
+    images, T, depths = _inputs(D=9)
+    with torch.no_grad():
+        old, new = legacy(images, T, depths), model(images, T, depths)
+    # The bias only shifted every plane's logit by one constant: the probabilities are the same.
+    assert torch.allclose(old - new, torch.full_like(old, 2.5), atol=1e-5)
+    assert torch.allclose(old.softmax(1), new.softmax(1), atol=1e-6)
+
+
+def test_optimizer_state_of_a_legacy_training_state_is_renumbered() -> None:
+    torch.manual_seed(4)
+    legacy = _legacy_model(TINY).train()
+    opt = torch.optim.Adam(legacy.parameters(), lr=1e-3)
+    images, T, depths = _inputs(D=6)
+    depth_cross_entropy(legacy(images, T, depths), torch.full((1, 16, 24), 2.0), depths).backward()
+    opt.step()
+    stored_model, stored_opt = legacy.state_dict(), opt.state_dict()
+    model = build_model(TINY).train()
+    model.load_state_dict(migrate_state_dict(stored_model), strict=True)
+    names = [n for n, _ in model.named_parameters()]
+    new_opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    new_opt.load_state_dict(migrate_optimizer_state(stored_opt, stored_model, names))
+    legacy_params = dict(legacy.named_parameters())
+    for name, param in model.named_parameters():
+        assert torch.equal(new_opt.state[param]["exp_avg"], opt.state[legacy_params[name]]["exp_avg"]), name
+    # A state of the current layout passes through unchanged.
+    assert migrate_optimizer_state(new_opt.state_dict(), model.state_dict(), names) == new_opt.state_dict()
 
 
 def test_depth_to_bin_and_loss() -> None:

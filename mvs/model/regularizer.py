@@ -3,7 +3,10 @@
 Resolution of the cells: H -> H/2 -> H/4 -> H/2 -> H (2x2 max-pool down; 3x3 stride-2 transposed
 convolution + GN + ReLU up; skips concatenated). Inputs of the cells, with the default config:
 [32, 16, 16, 32, 32]; hidden [16, 16, 16, 16, 8]. A 3x3 convolution maps the last hidden state to one
-logit per pixel.
+logit per pixel. That convolution has no bias: a constant added to every plane's logit cancels in
+the softmax over planes (and in the winner, the log-sum-exp difference and the training loss), so a
+bias would be a parameter with a gradient of exactly zero. Checkpoints written before it was dropped
+are migrated on load (``mvs.model.checkpoint.migrate_state_dict``).
 """
 
 from __future__ import annotations
@@ -44,7 +47,7 @@ class RecurrentUNet(nn.Module):
         )
         self.up1 = Upsample(h[2], cfg.gn_channels_per_group)
         self.up2 = Upsample(h[3], cfg.gn_channels_per_group)
-        self.head = nn.Conv2d(h[4], 1, 3, padding=1)
+        self.head = nn.Conv2d(h[4], 1, 3, padding=1, bias=False)  # no bias: see the module docstring
         self.non_local_cell = nl
 
     @property

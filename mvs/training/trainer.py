@@ -24,7 +24,7 @@ import torch
 from mvs.errors import ConfigError
 from mvs.evaluation import DepthScores, depth_scores
 from mvs.inference import autocast, index_to_depth, resolve_device, resolve_precision, sweep_hypotheses
-from mvs.model.checkpoint import save_checkpoint
+from mvs.model.checkpoint import migrate_optimizer_state, migrate_state_dict, save_checkpoint
 from mvs.model.features import standardize_images
 from mvs.model.loss import depth_cross_entropy, depth_to_bin
 from mvs.model.nr2net import NR2Net, build_model
@@ -122,8 +122,9 @@ class Trainer:
         diff = {k: (stored[k], current[k]) for k in current if k not in RESUMABLE_CHANGES and stored[k] != current[k]}
         if diff:
             raise ConfigError(f"{self.state_path}: cannot resume with a different config: {diff}")
-        self.model.load_state_dict(payload["model"], strict=True)
-        self.optimizer.load_state_dict(payload["optimizer"])
+        self.model.load_state_dict(migrate_state_dict(payload["model"]), strict=True)
+        names = [n for n, _ in self.model.named_parameters()]
+        self.optimizer.load_state_dict(migrate_optimizer_state(payload["optimizer"], payload["model"], names))
         self.schedule.load_state_dict(payload["schedule"])
         self.scaler.load_state_dict(payload["scaler"])
         self.rng.bit_generator.state = json.loads(payload["numpy_rng"])
