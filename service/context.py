@@ -11,6 +11,7 @@ from service.storage import ObjectStorage
 from service.store.db import Database
 from service.store.jobstore import JobStore
 from service.store.keystore import KeyStore
+from service.upload_slots import UploadSlots
 
 if TYPE_CHECKING:
     from worker.engine import Engine
@@ -27,6 +28,7 @@ class Services:
     storage: ObjectStorage
     queue: JobQueue
     closed: bool = field(default=False)
+    upload_slots: UploadSlots = field(default_factory=lambda: UploadSlots(4))
 
     def close(self) -> None:
         if self.closed:
@@ -51,7 +53,15 @@ def build_services(settings: Settings, queue: JobQueue | None = None, engine: En
     storage = ObjectStorage.from_settings(settings)
     if queue is None:
         queue = make_queue(settings, store, storage, engine)
-    return Services(settings=settings, db=db, store=store, keys=KeyStore(db), storage=storage, queue=queue)
+    return Services(
+        settings=settings,
+        db=db,
+        store=store,
+        keys=KeyStore(db),
+        storage=storage,
+        queue=queue,
+        upload_slots=UploadSlots(settings.max_uploads_per_key),
+    )
 
 
 def make_queue(settings: Settings, store: JobStore, storage: ObjectStorage, engine: Engine | None) -> JobQueue:

@@ -100,3 +100,27 @@ class StorageError(ServiceError):
     status = 502
     slug = "storage"
     title = "Object storage error"
+
+
+class TooManyRequests(ServiceError):
+    """A key has too many uploads in flight at once."""
+
+    status = 429
+    slug = "too-many-requests"
+    title = "Too many requests"
+
+
+class RequestTimeout(ServiceError):
+    """The client stopped sending its request body."""
+
+    status = 408
+    slug = "request-timeout"
+    title = "Request body timeout"
+
+
+class BadFraming(ServiceError):
+    """A request whose length is ambiguous (Content-Length together with Transfer-Encoding)."""
+
+    status = 400
+    slug = "bad-framing"
+    title = "Ambiguous request framing"

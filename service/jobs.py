@@ -37,7 +37,9 @@ from api_schemas.jobs import (
 from service.context import Services
 from service.errors import Conflict, InvalidRequest, InvalidScene, InvalidUpload, NotFound, Unavailable
 from service.logs import job_context
-from service.storage import input_key, job_prefix
+from service.scene_checks import check_cameras_fit_images, check_gt_depths, check_image_headers, check_view_files
+from service.settings import Settings
+from service.storage import input_key, job_prefix, pending_key
 from service.store.jobstore import FileEntry, utcnow
 from service.store.tables import ArtifactRow, JobRow
 from service.uploads import (
@@ -194,6 +196,13 @@ async def create_job_from_form(
     """Create a job from a multipart body with a ``scene`` archive (and ``params``): validated,
     stored, committed and queued; a body without ``scene`` creates an ``uploading`` job."""
     key = check_idempotency_key(idempotency_key)
+    with services.upload_slots.hold(owner):
+        return await _create_job_from_form(services, owner, content_type, body, key)
+
+
+async def _create_job_from_form(
+    services: Services, owner: str, content_type: str, body: AsyncIterator[bytes], key: str | None
+) -> tuple[Job, bool]:
     staging = _incoming(services, f"form-{uuid.uuid4().hex}")
     try:
         form = await receive_form(
@@ -212,7 +221,7 @@ async def create_job_from_form(
             limits = UploadLimits.from_settings(services.settings)
             entries = await to_thread.run_sync(extract_archive, form.archive, scene_dir, limits)
             views_total, input_views = await to_thread.run_sync(
-                validate_scene, scene_dir, entries, params, services.settings.max_views
+                validate_scene, scene_dir, entries, params, services.settings
             )
             return await to_thread.run_sync(
                 partial(_create_queued, services, owner, job_id, params, key, fingerprint, scene_dir, entries),
@@ -264,24 +273,34 @@ def _store_inputs(services: Services, job_id: str, scene_dir: Path, entries: lis
         services.storage.put_file(input_key(job_id, entry.path), scene_dir / entry.path)
 
 
-def validate_scene(scene_dir: Path, entries: list[FileEntry], params: JobParams, max_views: int) -> tuple[int, int]:
-    """Check the scene with the engine's loader; returns (views to reconstruct, views in the scene).
+def validate_scene(scene_dir: Path, entries: list[FileEntry], params: JobParams, settings: Settings) -> tuple[int, int]:
+    """Check every file of the scene, then load it with the engine's loader; returns (views to
+    reconstruct, views in the scene).
+
+    Order: the view count, files for views the scene lacks, image sizes from their headers (before
+    anything is decoded), ground-truth PFM headers, the engine's loader (cameras, pairs, full
+    decode of the images), each camera against its image's size.
 
     Raises:
         InvalidUpload: more views than allowed.
-        InvalidScene: what ``mvs.scene.load_scene`` found, with paths relative to the scene.
+        PayloadTooLarge: an image or depth map above the pixel limit.
+        InvalidScene: what the checks or ``mvs.scene.load_scene`` found, with paths relative to the scene.
     """
     from mvs.errors import MVSError
     from mvs.scene import load_scene
 
     images = sum(1 for e in entries if e.path.startswith("images/"))
-    if images > max_views:
-        raise InvalidUpload(f"the scene has {images} images, more than the limit of {max_views} views per job")
+    if images > settings.max_views:
+        raise InvalidUpload(f"the scene has {images} images, more than the limit of {settings.max_views} views per job")
+    check_view_files(entries)
+    check_image_headers(scene_dir, entries, settings.max_image_pixels)
+    check_gt_depths(scene_dir, entries, settings.max_image_pixels)
     try:
         scene = load_scene(scene_dir, views=params.views)
     except MVSError as exc:
         message = str(exc).replace(f"{scene_dir}/", "").replace(str(scene_dir), "the scene")
         raise InvalidScene(message) from None
+    check_cameras_fit_images(scene)
     return len(scene.views), images
 
 
@@ -309,13 +328,20 @@ async def put_file(
     expected_sha256: str | None,
 ) -> tuple[UploadedFile, bool]:
     """Store one input file of an uploading job (idempotent: the same path again replaces it)."""
-    settings = services.settings
     clean = check_scene_path(path)
     row = await to_thread.run_sync(services.store.get, job_id, owner)
     if row.status != JobStatus.uploading:
         raise Conflict(f"job {job_id} is {row.status}: files can only be added while it is uploading", job_id=job_id)
     if expected_sha256 is not None and (len(expected_sha256) != 64 or not _is_hex(expected_sha256)):
         raise InvalidRequest(f"X-Content-SHA256 must be 64 hex digits, got {expected_sha256!r}")
+    with services.upload_slots.hold(owner):
+        return await _put_file(services, owner, job_id, clean, body, expected_sha256)
+
+
+async def _put_file(
+    services: Services, owner: str, job_id: str, clean: str, body: AsyncIterator[bytes], expected_sha256: str | None
+) -> tuple[UploadedFile, bool]:
+    settings = services.settings
     staging = _incoming(services, f"file-{uuid.uuid4().hex}")
     try:
         size, digest = await receive_file(body, staging / "body", clean, settings.max_file_bytes)
@@ -324,18 +350,26 @@ async def put_file(
                 f"{clean}: the received bytes have SHA-256 {digest}, not the {expected_sha256.lower()} "
                 "given in X-Content-SHA256 (the upload was damaged; send it again)"
             )
-        await to_thread.run_sync(services.storage.put_file, input_key(job_id, clean), staging / "body")
-        created = await to_thread.run_sync(
-            partial(
-                services.store.add_file,
-                job_id,
-                owner,
-                FileEntry(clean, size, digest),
-                max_files=settings.max_files,
-                max_upload_bytes=settings.max_upload_bytes,
-                upload_ttl_seconds=settings.upload_ttl_seconds,
+        # The bytes go to a key of their own first; they replace the input only inside the store's
+        # transaction that checks the job is still uploading, so a PUT refused because a commit won
+        # the race changes nothing.
+        pending = pending_key(job_id, uuid.uuid4().hex)
+        await to_thread.run_sync(services.storage.put_file, pending, staging / "body")
+        try:
+            created = await to_thread.run_sync(
+                partial(
+                    services.store.add_file,
+                    job_id,
+                    owner,
+                    FileEntry(clean, size, digest),
+                    max_files=settings.max_files,
+                    max_upload_bytes=settings.max_upload_bytes,
+                    upload_ttl_seconds=settings.upload_ttl_seconds,
+                    place=lambda: services.storage.move(pending, input_key(job_id, clean)),
+                )
             )
-        )
+        finally:
+            await to_thread.run_sync(services.storage.delete, pending)
     finally:
         await to_thread.run_sync(lambda: shutil.rmtree(staging, ignore_errors=True))
     return UploadedFile(path=clean, size=size, sha256=digest), created
@@ -374,10 +408,12 @@ def commit_job(services: Services, owner: str, job_id: str) -> Job:
                 raise InvalidUpload(f"{f.path}: the stored file does not match its upload record; upload it again")
             entries.append(FileEntry(f.path, size, digest))
         params = JobParams.model_validate(row.params)
-        views_total, input_views = validate_scene(scene_dir, entries, params, services.settings.max_views)
+        views_total, input_views = validate_scene(scene_dir, entries, params, services.settings)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    row, changed = services.store.commit(job_id, owner, views_total=views_total, input_views=input_views)
+    row, changed = services.store.commit(
+        job_id, owner, views_total=views_total, input_views=input_views, expected_files=entries
+    )
     if changed:
         enqueue(services, job_id)
     return job_view(services.store.get(job_id, owner))

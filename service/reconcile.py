@@ -4,7 +4,9 @@
   its attempts) and is enqueued again; a queued job that never reached the queue is enqueued.
 - :func:`cleanup`: jobs past their expiry (finished ones after the retention time, abandoned
   uploads after the upload time limit, deleted ones at once) lose their objects, then their rows;
-  objects of jobs the store does not know and stale scratch folders are removed too.
+  the input of a canceled or failed job goes ``input_retention_seconds`` after it ended (its log
+  and status stay for the retention time); objects of jobs the store does not know and stale
+  scratch folders are removed too.
 - :class:`Maintenance`: a thread of the API process that runs both periodically.
 """
 
@@ -15,12 +17,13 @@ import shutil
 import threading
 import time
 from dataclasses import dataclass, field
-from datetime import datetime
+from datetime import datetime, timedelta
 
 from api_schemas.jobs import JobStatus
 from service.context import Services
 from service.jobs import enqueue, purge_job
-from service.storage import job_prefix
+from service.storage import input_prefix, job_prefix
+from service.store.jobstore import utcnow
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +40,7 @@ class CleanupReport:
     removed: list[str] = field(default_factory=list)
     abandoned_uploads: list[str] = field(default_factory=list)
     orphans: list[str] = field(default_factory=list)
+    freed_inputs: list[str] = field(default_factory=list)
     scratch: int = 0
 
 
@@ -81,6 +85,10 @@ def cleanup(services: Services, now: datetime | None = None) -> CleanupReport:
             report.abandoned_uploads.append(row.id)
         purge_job(services, row.id)
         report.removed.append(row.id)
+    before = (now or utcnow()) - timedelta(seconds=services.settings.input_retention_seconds)
+    for job_id in store.ended_without_result(before):
+        if services.storage.delete_prefix(input_prefix(job_id)):
+            report.freed_inputs.append(job_id)
     for job_id in services.storage.list_job_ids():
         if not store.exists(job_id):
             services.storage.delete_prefix(job_prefix(job_id))
@@ -92,12 +100,14 @@ def cleanup(services: Services, now: datetime | None = None) -> CleanupReport:
             if entry.stat().st_mtime < limit:
                 shutil.rmtree(entry, ignore_errors=True)
                 report.scratch += 1
-    if report.removed or report.orphans:
+    if report.removed or report.orphans or report.freed_inputs:
         log.info(
-            "cleanup: removed %d jobs (%d abandoned uploads), %d orphaned object folders",
+            "cleanup: removed %d jobs (%d abandoned uploads), %d orphaned object folders, "
+            "the input of %d canceled or failed jobs",
             len(report.removed),
             len(report.abandoned_uploads),
             len(report.orphans),
+            len(report.freed_inputs),
         )
     return report
 

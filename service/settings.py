@@ -96,6 +96,21 @@ class Settings(BaseSettings):
     max_file_bytes: int = Field(512 * MIB, ge=1, description="Bytes of one input file.")
     max_files: int = Field(10000, ge=1, description="Files in one job's input scene.")
     max_views: int = Field(2000, ge=2, description="Views in one scene.")
+    max_compression_ratio: float = Field(
+        100.0, ge=1.0, description="An archive and each member may expand at most this many times (past 64 KiB / 1 MiB)."
+    )
+    max_image_pixels: int = Field(
+        40_000_000, ge=1, description="Pixels (width x height, read from the header) of one input image."
+    )
+    max_uploads_per_key: int = Field(
+        4, ge=1, description="Uploads (archive POST, file PUT) one key may have in flight; 429 past it."
+    )
+    body_timeout_seconds: float = Field(
+        30.0, gt=0, description="A request body that sends nothing for this long is refused (408)."
+    )
+    input_retention_seconds: float = Field(
+        300.0, ge=0, description="The input of a canceled or failed job is deleted this long after it ended."
+    )
     max_request_bytes: int = Field(MIB, ge=1024, description="Body of requests other than uploads (JSON, forms).")
 
     retention_seconds: float = Field(7 * 86400.0, gt=0, description="Finished jobs are deleted after this.")

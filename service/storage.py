@@ -38,8 +38,17 @@ def job_prefix(job_id: str) -> str:
     return f"jobs/{job_id}/"
 
 
+def input_prefix(job_id: str) -> str:
+    return f"jobs/{job_id}/input/"
+
+
 def input_key(job_id: str, path: str) -> str:
     return f"jobs/{job_id}/input/{path}"
+
+
+def pending_key(job_id: str, upload_id: str) -> str:
+    """Where an uploaded file waits until the job store accepts it (then it is moved to its input key)."""
+    return f"jobs/{job_id}/pending/{upload_id}"
 
 
 def output_key(job_id: str, name: str) -> str:
@@ -215,6 +224,13 @@ class ObjectStorage:
         except ERRORS as exc:
             raise self._fail(prefix, exc) from exc
         return len(keys)
+
+    def move(self, source: str, target: str) -> None:
+        """Rename an object, replacing ``target`` (a server-side copy and delete on S3)."""
+        try:
+            obstore.rename(self.store, source, target, overwrite=True)
+        except ERRORS as exc:
+            raise self._fail(source, exc) from exc
 
     def delete(self, key: str) -> None:
         try:

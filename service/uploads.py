@@ -64,10 +64,20 @@ class UploadLimits:
     max_upload_bytes: int
     max_file_bytes: int
     max_files: int
+    max_compression_ratio: float = 100.0
+    """A member (and the archive as a whole) may expand at most this many times its compressed size."""
 
     @classmethod
     def from_settings(cls, settings: Settings) -> UploadLimits:
-        return cls(settings.max_upload_bytes, settings.max_file_bytes, settings.max_files)
+        return cls(
+            settings.max_upload_bytes, settings.max_file_bytes, settings.max_files, settings.max_compression_ratio
+        )
+
+
+MEMBER_RATIO_FLOOR = 64 * 1024
+ARCHIVE_RATIO_FLOOR = 1024 * 1024
+"""Bytes a member, and an archive, may always expand to whatever the ratio (small text files and
+masked depth maps compress far better than images)."""
 
 
 def safe_relative_path(name: str, where: str = "") -> str:
@@ -174,138 +184,161 @@ def _copy_member(source: BinaryIO, dest: Path, path: str, counter: _Counter, whe
     return FileEntry(path=path, size=size, sha256=digest.hexdigest())
 
 
-@dataclass(frozen=True)
-class _Member:
-    """A regular file of an archive: its name as stored and its declared size."""
-
-    name: str
-    declared_size: int
+_SCENE_TOPS = ("images", "cams", "gt_depths", "pair.txt", "gt_points.ply")
 
 
-def _common_root(names: list[str]) -> str | None:
-    """The single top-level folder every name is inside, when the scene is not at the top level."""
-    firsts = {n.split("/", 1)[0] for n in names}
-    if len(firsts) != 1 or any("/" not in n for n in names):
-        return None
-    root = firsts.pop()
-    return None if root in ("images", "cams", "gt_depths") else root
+class _Root:
+    """The single top-level folder a scene may be inside (``scan1/images/...``), decided by the first
+    file of the archive: a scene file at the top means no folder, anything else names it."""
+
+    def __init__(self) -> None:
+        self.decided = False
+        self.root: str | None = None
+
+    def strip(self, name: str) -> str:
+        if not self.decided:
+            self.decided = True
+            first = name.split("/", 1)[0]
+            if "/" in name and first not in _SCENE_TOPS:
+                self.root = first
+        if self.root is not None and name.startswith(self.root + "/"):
+            return name[len(self.root) + 1 :]
+        return name
 
 
-def _zip_members(archive: zipfile.ZipFile, limits: UploadLimits, where: str) -> list[_Member]:
-    members = []
+class _Entries:
+    """Counts every entry of an archive (folders and skipped files too) against ``max_files``, and
+    the declared bytes against the size and compression-ratio limits, before any data is read."""
+
+    def __init__(self, limits: UploadLimits, archive_bytes: int, where: str) -> None:
+        self.limits = limits
+        self.archive_bytes = max(archive_bytes, 1)
+        self.where = where
+        self.count = 0
+        self.unpacked = 0
+        self.seen: set[str] = set()
+        self.root = _Root()
+
+    def entry(self, name: str) -> None:
+        self.count += 1
+        if self.count > self.limits.max_files:
+            raise InvalidUpload(
+                f"the archive holds more than {self.limits.max_files} entries (files and folders count alike), "
+                "the limit per job"
+            )
+
+    def member(self, name: str, size: int, compressed: int | None) -> str:
+        """The scene path of a regular member, after every check that needs no data."""
+        where = self.where
+        path = check_scene_path(self.root.strip(safe_relative_path(name, where)), where)
+        if path in self.seen:
+            raise InvalidUpload(f"{where}{path!r} appears twice in the archive")
+        self.seen.add(path)
+        if size > self.limits.max_file_bytes:
+            raise PayloadTooLarge(
+                f"{where}{path}: {size} bytes, above the limit of {self.limits.max_file_bytes} bytes for one file"
+            )
+        ratio = self.limits.max_compression_ratio
+        if compressed is not None and size > MEMBER_RATIO_FLOOR and size > ratio * max(compressed, 1):
+            raise PayloadTooLarge(
+                f"{where}{path}: expands from {compressed} to {size} bytes, more than {ratio:g} times "
+                "(the compression ratio limit; a scene of images does not compress like that)"
+            )
+        self.unpacked += size
+        if self.unpacked > self.limits.max_upload_bytes:
+            raise PayloadTooLarge(
+                f"{where}{path}: the archive expands past {self.limits.max_upload_bytes} bytes, the limit per job"
+            )
+        if self.unpacked > ARCHIVE_RATIO_FLOOR and self.unpacked > ratio * self.archive_bytes:
+            raise PayloadTooLarge(
+                f"{where}{path}: the archive of {self.archive_bytes} bytes expands past {self.unpacked} bytes, "
+                f"more than {ratio:g} times its size (the compression ratio limit)"
+            )
+        return path
+
+
+def _refuse_special(name: str, link: bool, regular: bool, where: str) -> None:
+    if link:
+        raise InvalidUpload(f"{where}{name!r}: links are not allowed in a scene archive")
+    if not regular:
+        raise InvalidUpload(f"{where}{name!r}: only regular files are allowed in a scene archive")
+
+
+def _extract_zip(archive: zipfile.ZipFile, dest: Path, entries: _Entries, counter: _Counter) -> list[FileEntry]:
+    where = entries.where
+    plan = []
     for info in archive.infolist():
-        if len(members) > limits.max_files:
-            break
+        entries.entry(info.filename)
         mode = (info.external_attr >> 16) & 0o170000
         if mode == stat.S_IFLNK:
             raise InvalidUpload(f"{where}{info.filename!r}: symbolic links are not allowed in a scene archive")
         if info.is_dir() or ARCHIVE_JUNK.search(info.filename):
             continue
-        if mode not in (0, stat.S_IFREG):
-            raise InvalidUpload(f"{where}{info.filename!r}: only regular files are allowed in a scene archive")
+        _refuse_special(info.filename, False, mode in (0, stat.S_IFREG), where)
         if info.flag_bits & 0x1:
             raise InvalidUpload(f"{where}{info.filename!r}: encrypted archive members are not supported")
-        members.append(_Member(info.filename, info.file_size))
-    return members
+        # A zip member never yields more than its declared size (zipfile stops there), so the
+        # declared sizes bound what is written.
+        plan.append((info, entries.member(info.filename, info.file_size, info.compress_size)))
+    if not plan:
+        raise InvalidUpload("the archive holds no files")
+    return [_write_member(archive.open(info), dest, path, counter, where) for info, path in plan]
 
 
-def _tar_members(archive: tarfile.TarFile, limits: UploadLimits, where: str) -> list[_Member]:
-    """The regular members, refusing sizes over the limits before their data is read (a tar's sizes
-    are the true lengths of its data, so a compressed tar bomb stops here)."""
-    members = []
-    total = 0
-    for info in archive:
-        total += info.size
-        if info.size > limits.max_file_bytes:
-            raise PayloadTooLarge(
-                f"{where}{info.name!r}: {info.size} bytes, above the limit of {limits.max_file_bytes} bytes "
-                "for one file"
-            )
-        if total > limits.max_upload_bytes:
-            raise PayloadTooLarge(
-                f"{where}{info.name!r}: the archive expands past {limits.max_upload_bytes} bytes, the limit per job"
-            )
-        if len(members) > limits.max_files:
-            break
-        if info.issym() or info.islnk():
-            raise InvalidUpload(f"{where}{info.name!r}: links are not allowed in a scene archive")
-        if info.isdir() or ARCHIVE_JUNK.search(info.name):
+def _extract_tar(archive: tarfile.TarFile, dest: Path, entries: _Entries, counter: _Counter) -> list[FileEntry]:
+    """One pass over the stream: each header is checked (a tar's sizes are the true lengths of its
+    data, so a compressed tar bomb stops at its header), then its data is written."""
+    where = entries.where
+    written = []
+    while (info := archive.next()) is not None:
+        entries.entry(info.name)
+        archive.members = []  # tarfile keeps every header it read; a stream of headers must not pile up
+        if info.isdir() or (info.isreg() and ARCHIVE_JUNK.search(info.name)):
             continue
-        if not info.isreg():
-            raise InvalidUpload(f"{where}{info.name!r}: only regular files are allowed in a scene archive")
-        members.append(_Member(info.name, info.size))
-    return members
+        _refuse_special(info.name, info.issym() or info.islnk(), info.isreg(), where)
+        path = entries.member(info.name, info.size, None)
+        source = archive.extractfile(info)
+        assert source is not None
+        written.append(_write_member(source, dest, path, counter, where))
+    if not written:
+        raise InvalidUpload("the archive holds no files")
+    return written
 
 
 def extract_archive(archive_path: Path, dest: Path, limits: UploadLimits) -> list[FileEntry]:
-    """Extract a zip or tar (plain, gz, bz2, xz) scene archive into ``dest``.
+    """Extract a zip or tar (plain, gz, bz2, xz) scene archive into ``dest``, reading it once.
 
-    A scene inside one top-level folder (``scan1/images/...``) is moved up to ``dest``. Every name
-    is checked before any byte is written; then the members are extracted in one pass (a tar is
-    read as a stream twice: for its names, then for its data, never seeking back).
+    A scene inside one top-level folder (``scan1/images/...``) is moved up to ``dest``. Every entry
+    (folders too) counts against the file limit; every name, size and compression ratio is checked
+    before that member's data is read; the bytes actually decompressed are counted as they are
+    written. ``dest`` is scratch space the caller removes on failure.
 
     Returns:
         The extracted files with their sizes and SHA-256, in archive order.
 
     Raises:
         InvalidUpload: not an archive, corrupt, unsafe or unexpected names, links, duplicates,
-            too many files, a file whose content does not match its extension.
-        PayloadTooLarge: the bytes decompressed so far pass a limit (checked while extracting).
+            too many entries, a file whose content does not match its extension.
+        PayloadTooLarge: a member or the archive passes a size or compression-ratio limit.
     """
     where = "archive member "
     dest.mkdir(parents=True, exist_ok=True)
     corrupt = (zipfile.BadZipFile, tarfile.TarError, zlib.error, EOFError, OSError, ValueError, NotImplementedError)
     kind = "zip" if zipfile.is_zipfile(archive_path) else "tar"
+    entries = _Entries(limits, archive_path.stat().st_size, where)
+    counter = _Counter(limits)
     try:
         if kind == "zip":
             with zipfile.ZipFile(archive_path) as archive:
-                plan = _plan(_zip_members(archive, limits, where), limits, where)
-                counter = _Counter(limits)
-                return [_write_member(archive.open(name), dest, path, counter, where) for name, path in plan]
+                return _extract_zip(archive, dest, entries, counter)
         try:
             stream = tarfile.open(archive_path, "r|*")
         except tarfile.ReadError:
             raise InvalidUpload("the uploaded scene is not a zip or tar archive (or the archive is corrupt)") from None
         with stream:
-            plan = _plan(_tar_members(stream, limits, where), limits, where)
-        wanted = dict(plan)
-        counter = _Counter(limits)
-        entries = []
-        with tarfile.open(archive_path, "r|*") as archive:
-            for info in archive:
-                if info.isreg() and info.name in wanted:
-                    source = archive.extractfile(info)
-                    assert source is not None
-                    entries.append(_write_member(source, dest, wanted.pop(info.name), counter, where))
-        if wanted:
-            raise InvalidUpload(f"the tar archive changed between two reads ({len(wanted)} members missing)")
-        return entries
+            return _extract_tar(stream, dest, entries, counter)
     except corrupt as exc:
         raise InvalidUpload(f"the {kind} archive is corrupt: {exc}") from exc
-
-
-def _plan(members: list[_Member], limits: UploadLimits, where: str) -> list[tuple[str, str]]:
-    """(name in the archive, path in the scene) of each member, after every check on names."""
-    if len(members) > limits.max_files:
-        raise InvalidUpload(f"the archive holds more than {limits.max_files} files, the limit per job")
-    if not members:
-        raise InvalidUpload("the archive holds no files")
-    names = [safe_relative_path(m.name, where) for m in members]
-    root = _common_root(names)
-    seen: set[str] = set()
-    plan = []
-    for member, name in zip(members, names, strict=True):
-        path = check_scene_path(name[len(root) + 1 :] if root else name, where)
-        if path in seen:
-            raise InvalidUpload(f"{where}{path!r} appears twice in the archive")
-        seen.add(path)
-        if member.declared_size > limits.max_file_bytes:
-            raise PayloadTooLarge(
-                f"{where}{path}: {member.declared_size} bytes, above the limit of "
-                f"{limits.max_file_bytes} bytes for one file"
-            )
-        plan.append((member.name, path))
-    return plan
 
 
 @dataclass
@@ -438,6 +471,10 @@ def parse_params_json(text: str | None) -> dict[str, object]:
         raise InvalidRequest(
             f"the 'params' field is not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}"
         ) from None
+    except RecursionError:
+        raise InvalidRequest("the 'params' field is nested too deeply to be job parameters") from None
+    except ValueError as exc:  # e.g. an integer of more than 4300 digits
+        raise InvalidRequest(f"the 'params' field holds a value that cannot be read: {exc}") from None
     if not isinstance(value, dict):
         raise InvalidRequest(f"the 'params' field must be a JSON object, got {type(value).__name__}")
     return value

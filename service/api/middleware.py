@@ -7,10 +7,11 @@ import re
 import time
 from collections.abc import Callable
 
+import anyio
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from api_schemas.problems import PROBLEM_BASE, PROBLEM_MEDIA_TYPE
-from service.errors import PayloadTooLarge
+from service.errors import BadFraming, PayloadTooLarge, RequestTimeout, ServiceError
 from service.logs import job_context
 from service.metrics import ServiceMetrics
 from service.settings import Settings
@@ -30,7 +31,12 @@ def body_limit(settings: Settings, method: str, path: str, content_type: str) ->
 
 class BodyLimitMiddleware:
     """Refuses a body larger than its limit with 413: at once when Content-Length says so, else as
-    soon as the bytes received pass it (the handler's read raises, nothing more is read)."""
+    soon as the bytes received pass it (the handler's read raises, nothing more is read).
+
+    Also refuses, with 400, a request that sends both Content-Length and Transfer-Encoding (two
+    answers to "where does the body end", the root of request smuggling), and, with 408, a body
+    that stops arriving for ``body_timeout_seconds`` (a client that promised 1000 bytes and sent 13
+    no longer holds a connection and a handler forever)."""
 
     def __init__(self, app: ASGIApp, settings: Callable[[], Settings]) -> None:
         self.app = app
@@ -41,8 +47,18 @@ class BodyLimitMiddleware:
             await self.app(scope, receive, send)
             return
         headers = dict(scope.get("headers") or [])
+        settings = self.settings()
+        if b"content-length" in headers and b"transfer-encoding" in headers:
+            await _send_problem(
+                send,
+                scope["path"],
+                BadFraming,
+                "the request has both Content-Length and Transfer-Encoding headers; send exactly one of them",
+            )
+            return
         content_type = headers.get(b"content-type", b"").decode("latin-1").lower()
-        limit = body_limit(self.settings(), scope["method"], scope["path"], content_type)
+        limit = body_limit(settings, scope["method"], scope["path"], content_type)
+        timeout = settings.body_timeout_seconds
         declared = headers.get(b"content-length")
         if declared is not None and declared.isdigit() and int(declared) > limit:
             await _send_too_large(
@@ -50,12 +66,23 @@ class BodyLimitMiddleware:
             )
             return
         received = 0
+        complete = False
 
         async def limited_receive() -> Message:
-            nonlocal received
-            message = await receive()
+            nonlocal received, complete
+            if complete:  # after the body only a disconnect can come: wait for it as long as it takes
+                return await receive()
+            try:
+                with anyio.fail_after(timeout):
+                    message = await receive()
+            except TimeoutError:
+                raise RequestTimeout(
+                    f"no byte of the request body arrived for {timeout:g} s after {received} bytes; "
+                    "the request was abandoned (send the whole body without pausing)"
+                ) from None
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
+                complete = not message.get("more_body", False)
                 if received > limit:
                     raise PayloadTooLarge(f"the request body is larger than the limit of {limit} bytes")
             return message
@@ -64,11 +91,15 @@ class BodyLimitMiddleware:
 
 
 async def _send_too_large(send: Send, path: str, detail: str) -> None:
+    await _send_problem(send, path, PayloadTooLarge, detail)
+
+
+async def _send_problem(send: Send, path: str, error: type[ServiceError], detail: str) -> None:
     body = json.dumps(
         {
-            "type": PROBLEM_BASE + PayloadTooLarge.slug,
-            "title": PayloadTooLarge.title,
-            "status": 413,
+            "type": PROBLEM_BASE + error.slug,
+            "title": error.title,
+            "status": error.status,
             "detail": detail,
             "instance": path,
         }
@@ -76,7 +107,7 @@ async def _send_too_large(send: Send, path: str, detail: str) -> None:
     await send(
         {
             "type": "http.response.start",
-            "status": 413,
+            "status": error.status,
             "headers": [
                 (b"content-type", PROBLEM_MEDIA_TYPE.encode()),
                 (b"content-length", str(len(body)).encode()),

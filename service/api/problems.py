@@ -81,7 +81,11 @@ def install_problem_handlers(app: FastAPI) -> None:
             headers = {"WWW-Authenticate": 'ApiKey header="X-API-Key"'}
         if isinstance(exc, RangeNotSatisfiable) and "size" in exc.extra:
             headers = {"Content-Range": f"bytes */{exc.extra['size']}"}
-        extra = {k: v for k, v in exc.extra.items() if k != "size"}
+        if "retry_after" in exc.extra:
+            headers = {"Retry-After": str(exc.extra["retry_after"])}
+        if exc.status in (400, 408):  # the body was not read to its end: the connection cannot be reused
+            headers = {"Connection": "close"}
+        extra = {k: v for k, v in exc.extra.items() if k not in ("size", "retry_after")}
         return problem(exc.status, exc.slug, exc.title, exc.detail, request, headers, **extra)
 
     @app.exception_handler(MVSError)

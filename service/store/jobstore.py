@@ -227,8 +227,12 @@ class JobStore:
         max_files: int,
         max_upload_bytes: int,
         upload_ttl_seconds: float,
+        place: Callable[[], None] | None = None,
     ) -> bool:
         """Record an uploaded input file (replacing one at the same path); True when it is new.
+
+        ``place`` (moving the bytes to the job's input) runs while the job's row is locked and only
+        once every check passed, so a refused file never replaces an input a commit validated.
 
         Raises:
             Conflict: the job is not uploading any more.
@@ -262,6 +266,8 @@ class JobStore:
                 )
             else:
                 old.size, old.sha256, old.uploaded_at = entry.size, entry.sha256, now
+            if place is not None:
+                place()
             row.input_files, row.input_bytes = files, total
             row.expires_at = now + timedelta(seconds=upload_ttl_seconds)
             self._touch(row, now)
@@ -293,11 +299,23 @@ class JobStore:
                 .all()
             )
 
-    def commit(self, job_id: str, owner: str, *, views_total: int, input_views: int) -> tuple[JobRow, bool]:
+    def commit(
+        self,
+        job_id: str,
+        owner: str,
+        *,
+        views_total: int,
+        input_views: int,
+        expected_files: Sequence[FileEntry] | None = None,
+    ) -> tuple[JobRow, bool]:
         """``uploading -> queued``; a job already past uploading is returned unchanged (False).
 
+        Args:
+            expected_files: the files the caller validated; the commit is refused when the job's
+                files changed since (a PUT that landed while the scene was being checked).
+
         Raises:
-            Conflict: the job was canceled or failed while uploading.
+            Conflict: the job was canceled or failed while uploading, or its files changed.
         """
         now = self.clock()
         with self.db.write() as session:
@@ -306,6 +324,15 @@ class JobStore:
                 if row.status in (JobStatus.canceled, JobStatus.failed) and row.committed_at is None:
                     raise Conflict(f"job {job_id} is {row.status} and cannot be committed", job_id=job_id)
                 return row, False
+            if expected_files is not None:
+                current = session.execute(
+                    select(JobFileRow.path, JobFileRow.sha256).where(JobFileRow.job_id == job_id)
+                ).all()
+                if sorted((p, h) for p, h in current) != sorted((e.path, e.sha256) for e in expected_files):
+                    raise Conflict(
+                        f"job {job_id}: its files changed while the commit checked them; commit again",
+                        job_id=job_id,
+                    )
             self._move(row, JobStatus.queued, now)
             row.stage = JobStage.queued.value
             row.committed_at = now
@@ -779,6 +806,23 @@ class JobStore:
                         JobRow.expires_at.is_not(None),
                         JobRow.expires_at <= now,
                         JobRow.status != JobStatus.running.value,
+                    )
+                )
+                .scalars()
+                .all()
+            )
+
+    def ended_without_result(self, before: datetime) -> list[str]:
+        """Ids of canceled or failed jobs that ended before ``before`` and had input files (whose
+        input the cleanup frees ahead of the rest of the job)."""
+        with self.db.read() as session:
+            return list(
+                session.execute(
+                    select(JobRow.id).where(
+                        JobRow.status.in_([JobStatus.canceled.value, JobStatus.failed.value]),
+                        JobRow.finished_at.is_not(None),
+                        JobRow.finished_at <= before,
+                        JobRow.input_files > 0,
                     )
                 )
                 .scalars()

@@ -11,6 +11,7 @@ import zipfile
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from svc_helpers import LOCAL_CLIENT, scene_dir, scene_files, tar_bytes, upload, zip_bytes
@@ -35,7 +36,18 @@ def _corrupt_zip(tmp: Path) -> bytes:
 
 
 def _bomb(count: int, size: int) -> dict[str, bytes]:
+    """Zero-filled members: they compress about 1000 times."""
     return {f"images/{i:08d}.png": PNG + bytes(size - len(PNG)) for i in range(count)}
+
+
+def _dense_bomb(count: int, size: int) -> dict[str, bytes]:
+    """Members of random bits (one bit per byte): they compress about 7 times, under the ratio
+    limit, so only the total of unpacked bytes stops them."""
+    rng = np.random.default_rng(0)
+    return {
+        f"images/{i:08d}.png": PNG + rng.integers(0, 2, size - len(PNG), dtype=np.uint8).tobytes()
+        for i in range(count)
+    }
 
 
 CASES: list[tuple[str, Callable[[Path], bytes], int, str]] = [
@@ -61,13 +73,15 @@ CASES: list[tuple[str, Callable[[Path], bytes], int, str]] = [
         "links are not allowed",
     ),
     ("zip bomb, one member", lambda t: zip_bytes(_bomb(1, 2 * MIB)), 413, "limit of 1048576 bytes for one file"),
-    ("zip bomb, many members", lambda t: zip_bytes(_bomb(5, MIB - 1)), 413, "expands past 4194304 bytes"),
-    ("tar.gz bomb", lambda t: tar_bytes(_bomb(5, MIB - 1)), 413, "expands past 4194304 bytes"),
+    ("zip bomb, many members", lambda t: zip_bytes(_dense_bomb(5, MIB - 1)), 413, "expands past 4194304 bytes"),
+    ("tar.gz bomb", lambda t: tar_bytes(_dense_bomb(5, MIB - 1)), 413, "expands past 4194304 bytes"),
+    ("zip of zeros", lambda t: zip_bytes(_bomb(3, MIB - 1)), 413, "more than 100 times (the compression ratio"),
+    ("tar.gz of zeros", lambda t: tar_bytes(_bomb(3, MIB - 1)), 413, "times its size (the compression ratio limit)"),
     (
         "too many files",
         lambda t: zip_bytes({f"gt_depths/{i:08d}.pfm": b"Pf\n" for i in range(51)}),
         422,
-        "more than 50 files",
+        "more than 50 entries",
     ),
     ("empty archive", lambda t: zip_bytes({}), 422, "holds no files"),
     (

@@ -32,9 +32,11 @@ def _parse_last_event_id(value: str | None) -> tuple[int, int]:
         return 0, 0
     version, _, log_next = value.partition(":")
     try:
-        return int(version), int(log_next or 0)
+        parsed = int(version), int(log_next or 0)
     except ValueError:
         return 0, 0
+    # An id no stream of this server sent (negative, past a 32-bit integer) starts from the beginning.
+    return parsed if all(0 <= n < 2**31 for n in parsed) else (0, 0)
 
 
 def _event(kind: str, data: object, event_id: str | None = None) -> bytes:

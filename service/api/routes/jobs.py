@@ -14,6 +14,9 @@ from service.api.problems import PROBLEM_RESPONSES
 from service.errors import InvalidRequest
 from service.uploads import parse_params_json
 
+MAX_OFFSET = 2**31 - 1
+"""Offsets and line numbers beyond a 32-bit integer are refused (422) before they reach the database."""
+
 router = APIRouter(prefix="/jobs", tags=["jobs"], responses=PROBLEM_RESPONSES)
 
 IdempotencyKey = Annotated[
@@ -98,7 +101,7 @@ def list_jobs(
     owner: OwnerDep,
     status_filter: Annotated[JobStatus | None, Query(alias="status", description="Only jobs in this status.")] = None,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_OFFSET, description="Jobs to skip (at most 2**31 - 1).")] = 0,
 ) -> JobPage:
     return jobs.list_jobs(services, owner, status_filter, limit, offset)
 

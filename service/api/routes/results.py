@@ -19,7 +19,7 @@ from service.errors import StorageError
 
 router = APIRouter(prefix="/jobs/{job_id}", tags=["results"], responses=PROBLEM_RESPONSES)
 
-ViewId = Annotated[int, Path(ge=0, description="The view id (the number in its file names).")]
+ViewId = Annotated[int, Path(ge=0, le=99_999_999, description="The view id (the number in its file names).")]
 Format = Annotated[DepthFormat, Query(description="pfm (as stored), npy (float32 array) or png (16-bit).")]
 
 BINARY_SCHEMA = {"schema": {"type": "string", "format": "binary"}}
@@ -147,7 +147,9 @@ def job_log(
     job_id: str,
     services: ServicesDep,
     owner: OwnerDep,
-    since: Annotated[int, Query(ge=0, description="First line to return (0-based); pass `next` to continue.")] = 0,
+    since: Annotated[
+        int, Query(ge=0, le=2**31 - 1, description="First line to return (0-based); pass `next` to continue.")
+    ] = 0,
     limit: Annotated[int, Query(ge=1, le=5000)] = 1000,
 ) -> LogPage:
     return jobs.job_logs(services, owner, job_id, since, limit)
