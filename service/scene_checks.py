@@ -4,15 +4,16 @@ ground-truth PFM headers against their file lengths, and (after loading) each ca
 size of its image.
 
 The engine's ``mvs.scene.load_scene`` decodes every image in full; an image of 13000x13000 pixels
-compressed to 160 KB would cost gigabytes there, so the header is read first.
+compressed to 160 KB would cost gigabytes there, so the header is read first (by this module: Pillow
+refuses to open an image far past its own limit, without saying its size).
 """
 
 from __future__ import annotations
 
 import re
+import struct
 from pathlib import Path
 
-from mvs.io.images import image_size
 from mvs.scene import Scene
 from service.errors import InvalidScene, PayloadTooLarge
 from service.store.jobstore import FileEntry
@@ -46,6 +47,38 @@ def check_view_files(entries: list[FileEntry]) -> None:
         )
 
 
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def header_size(path: Path) -> tuple[int, int]:
+    """(W, H) of a PNG or JPEG from its header alone (Pillow refuses to even open an image far past
+    its own pixel limit, so the size is read here).
+
+    Raises:
+        ValueError: not a PNG or JPEG header this can read.
+    """
+    with open(path, "rb") as f:
+        head = f.read(24)
+        if head.startswith(b"\x89PNG\r\n\x1a\n"):
+            if head[12:16] != b"IHDR":
+                raise ValueError("the PNG does not start with its IHDR chunk")
+            return struct.unpack(">II", head[16:24])
+        if not head.startswith(b"\xff\xd8"):
+            raise ValueError("neither a PNG nor a JPEG")
+        f.seek(2)
+        while True:
+            marker = f.read(2)
+            if len(marker) < 2 or marker[0] != 0xFF:
+                raise ValueError("no frame header found in the JPEG")
+            if marker[1] in (0xD8, 0x01) or 0xD0 <= marker[1] <= 0xD7:
+                continue
+            length = struct.unpack(">H", f.read(2))[0]
+            if marker[1] in _JPEG_SOF:
+                height, width = struct.unpack(">xHH", f.read(5))
+                return width, height
+            f.seek(length - 2, 1)
+
+
 def check_image_headers(scene_dir: Path, entries: list[FileEntry], max_pixels: int) -> dict[str, tuple[int, int]]:
     """The (W, H) of every image, from its header, each at most ``max_pixels`` pixels.
 
@@ -58,9 +91,9 @@ def check_image_headers(scene_dir: Path, entries: list[FileEntry], max_pixels: i
         if not entry.path.startswith("images/"):
             continue
         try:
-            width, height = image_size(scene_dir / entry.path)
-        except Exception as exc:  # SceneError, or anything Pillow raises on a damaged header
-            raise InvalidScene(f"{entry.path}: cannot read the image header ({type(exc).__name__})") from None
+            width, height = header_size(scene_dir / entry.path)
+        except (ValueError, struct.error) as exc:
+            raise InvalidScene(f"{entry.path}: cannot read the image header ({exc})") from None
         if width * height > max_pixels:
             raise PayloadTooLarge(
                 f"{entry.path}: {width}x{height} pixels ({width * height}), above the limit of {max_pixels} "
@@ -111,15 +144,15 @@ def check_gt_depths(scene_dir: Path, entries: list[FileEntry], max_pixels: int) 
             raise InvalidScene(f"{entry.path}: not a readable PFM depth map ({exc})") from None
         if channels != 1 or width == 0 or height == 0:
             raise InvalidScene(f"{entry.path}: a depth map is a one-channel PFM ('Pf') of at least 1x1 pixels")
-        if width * height > max_pixels:
-            raise PayloadTooLarge(
-                f"{entry.path}: {width}x{height} pixels, above the limit of {max_pixels} pixels per image"
-            )
         expected = header + 4 * width * height
         if entry.size != expected:
             raise InvalidScene(
                 f"{entry.path}: its header says {width}x{height} pixels ({expected} bytes with the header), "
                 f"but the file has {entry.size} bytes; the file is truncated or its header is wrong"
+            )
+        if width * height > max_pixels:
+            raise PayloadTooLarge(
+                f"{entry.path}: {width}x{height} pixels, above the limit of {max_pixels} pixels per image"
             )
 
 

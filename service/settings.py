@@ -97,7 +97,9 @@ class Settings(BaseSettings):
     max_files: int = Field(10000, ge=1, description="Files in one job's input scene.")
     max_views: int = Field(2000, ge=2, description="Views in one scene.")
     max_compression_ratio: float = Field(
-        100.0, ge=1.0, description="An archive and each member may expand at most this many times (past 64 KiB / 1 MiB)."
+        100.0,
+        ge=1.0,
+        description="An archive (past 1 MiB) and each member (past 64 KiB) may expand at most this much.",
     )
     max_image_pixels: int = Field(
         40_000_000, ge=1, description="Pixels (width x height, read from the header) of one input image."

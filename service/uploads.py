@@ -324,21 +324,28 @@ def extract_archive(archive_path: Path, dest: Path, limits: UploadLimits) -> lis
     where = "archive member "
     dest.mkdir(parents=True, exist_ok=True)
     corrupt = (zipfile.BadZipFile, tarfile.TarError, zlib.error, EOFError, OSError, ValueError, NotImplementedError)
-    kind = "zip" if zipfile.is_zipfile(archive_path) else "tar"
-    entries = _Entries(limits, archive_path.stat().st_size, where)
-    counter = _Counter(limits)
-    try:
-        if kind == "zip":
-            with zipfile.ZipFile(archive_path) as archive:
-                return _extract_zip(archive, dest, entries, counter)
+    with open(archive_path, "rb") as raw:
+        seekable = raw.seekable() and stat.S_ISREG(os.fstat(raw.fileno()).st_mode)
+        kind = "zip" if seekable and zipfile.is_zipfile(raw) else "tar"
+        entries = _Entries(limits, os.fstat(raw.fileno()).st_size, where)
+        counter = _Counter(limits)
         try:
-            stream = tarfile.open(archive_path, "r|*")
-        except tarfile.ReadError:
-            raise InvalidUpload("the uploaded scene is not a zip or tar archive (or the archive is corrupt)") from None
-        with stream:
-            return _extract_tar(stream, dest, entries, counter)
-    except corrupt as exc:
-        raise InvalidUpload(f"the {kind} archive is corrupt: {exc}") from exc
+            if kind == "zip":
+                raw.seek(0)
+                with zipfile.ZipFile(raw) as archive:
+                    return _extract_zip(archive, dest, entries, counter)
+            if seekable:
+                raw.seek(0)
+            try:
+                stream = tarfile.open(fileobj=raw, mode="r|*")
+            except tarfile.ReadError:
+                raise InvalidUpload(
+                    "the uploaded scene is not a zip or tar archive (or the archive is corrupt)"
+                ) from None
+            with stream:
+                return _extract_tar(stream, dest, entries, counter)
+        except corrupt as exc:
+            raise InvalidUpload(f"the {kind} archive is corrupt: {exc}") from exc
 
 
 @dataclass

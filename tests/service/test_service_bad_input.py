@@ -45,8 +45,7 @@ def _dense_bomb(count: int, size: int) -> dict[str, bytes]:
     limit, so only the total of unpacked bytes stops them."""
     rng = np.random.default_rng(0)
     return {
-        f"images/{i:08d}.png": PNG + rng.integers(0, 2, size - len(PNG), dtype=np.uint8).tobytes()
-        for i in range(count)
+        f"images/{i:08d}.png": PNG + rng.integers(0, 2, size - len(PNG), dtype=np.uint8).tobytes() for i in range(count)
     }
 
 
