@@ -20,3 +20,6 @@ class Check(BaseModel):
 class Readiness(BaseModel):
     status: Literal["ready", "not ready"]
     checks: dict[str, Check]
+    workers: Check | None = None
+    """Whether a worker was seen within the stale time; informative, not part of ``status`` (the
+    API serves without workers, and workers wait for a ready API)."""

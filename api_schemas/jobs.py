@@ -142,6 +142,7 @@ class Job(BaseModel):
         None, description="Estimated seconds to the end, from the measured view times; null when unknown."
     )
     error: str | None = Field(None, description="A user-readable reason when the job failed.")
+    notice: str | None = Field(None, description="Why a queued job may wait, e.g. 'no worker has been seen for 300 s'.")
     cancel_requested: bool = False
     attempts: int = Field(0, description="Times a worker started the job.")
     input: JobInput = Field(default_factory=JobInput)

@@ -116,15 +116,34 @@ def _eta(row: JobRow, timings: JobTimings, fusion_seconds_per_view: float | None
     return round(remaining * mean - running_for + tail, 1)
 
 
+def worker_notice(services: Services) -> str | None:
+    """ "no worker has been seen for N s" when no worker said it was alive within the stale time."""
+    seen = services.queue.worker_seen_seconds_ago()
+    if seen is None:
+        return f"no worker has been seen on the {services.queue.kind} queue; start one (nr2 worker)"
+    if seen > services.settings.stale_after_seconds:
+        return f"no worker has been seen for {seen:.0f} s; start one (nr2 worker)"
+    return None
+
+
+def _with_notice(job: Job, notice: str | None) -> Job:
+    return job.model_copy(update={"notice": notice}) if job.status == JobStatus.queued and notice else job
+
+
 def get_job(services: Services, owner: str, job_id: str) -> Job:
     row = services.store.get(job_id, owner)
-    return job_view(row, services.store.fusion_seconds_per_view())
+    job = job_view(row, services.store.fusion_seconds_per_view())
+    return _with_notice(job, worker_notice(services)) if job.status == JobStatus.queued else job
 
 
 def list_jobs(services: Services, owner: str, status: JobStatus | None, limit: int, offset: int) -> JobPage:
     rows, total = services.store.list(owner, status, limit, offset)
     per_view = services.store.fusion_seconds_per_view()
-    return JobPage(items=[job_view(r, per_view) for r in rows], total=total, limit=limit, offset=offset)
+    items = [job_view(r, per_view) for r in rows]
+    if any(j.status == JobStatus.queued for j in items):
+        notice = worker_notice(services)
+        items = [_with_notice(j, notice) for j in items]
+    return JobPage(items=items, total=total, limit=limit, offset=offset)
 
 
 # --------------------------------------------------------------------------- creation

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -49,8 +50,17 @@ class JobQueue(Protocol):
     def ping(self) -> None:
         """Raise unless the queue can take jobs."""
 
+    def worker_seen_seconds_ago(self) -> float | None:
+        """Seconds since a worker last said it was alive (0 for workers inside this process);
+        None when no worker has ever been seen."""
+
     def close(self) -> None:
         """Stop taking jobs and let running ones stop at their next view."""
+
+
+def workers_key(queue_name: str) -> str:
+    """The Redis hash where each Celery worker of ``queue_name`` writes the time it was last alive."""
+    return f"nr2:workers:{queue_name}"
 
 
 class FakeQueue:
@@ -63,6 +73,8 @@ class FakeQueue:
         self.enqueued: list[str] = []
         self.broken = False
         self.stop = threading.Event()
+        self.worker_seen: float | None = 0.0
+        """What :meth:`worker_seen_seconds_ago` answers (tests set it)."""
 
     def enqueue(self, job_id: str, delay_seconds: float = 0.0) -> None:
         if self.broken:
@@ -76,6 +88,9 @@ class FakeQueue:
     def ping(self) -> None:
         if self.broken:
             raise Unavailable("the fake queue is broken (test setting)")
+
+    def worker_seen_seconds_ago(self) -> float | None:
+        return self.worker_seen
 
     def close(self) -> None:
         self.stop.set()
@@ -148,6 +163,9 @@ class InProcessQueue:
         if self.stop.is_set():
             raise Unavailable("the in-process executor is shutting down")
 
+    def worker_seen_seconds_ago(self) -> float | None:
+        return 0.0
+
     def idle(self) -> bool:
         """True when no job runs or waits (for tests and graceful shutdown)."""
         with self._lock:
@@ -210,6 +228,17 @@ class CeleryQueue:
             self._client().ping()
         except Exception as exc:
             raise Unavailable(f"broker {self.broker_name} does not answer: {exc}") from exc
+
+    def worker_seen_seconds_ago(self) -> float | None:
+        """From the times the workers write every heartbeat (``worker.celery_app``); None also
+        when Redis does not answer (the broker check says so)."""
+        try:
+            seen = self._client().hvals(workers_key(self.queue_name))
+        except Exception:
+            return None
+        if not seen:
+            return None
+        return max(time.time() - max(float(v) for v in seen), 0.0)
 
     def close(self) -> None:
         if self._redis is not None:

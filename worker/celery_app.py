@@ -130,5 +130,25 @@ def _setup_logging(**_: Any) -> None:
     configure_logging(settings.log_level, settings.log_json)
 
 
+_liveness: list[Any] = []
+
+
+@signals.worker_ready.connect
+def _start_liveness(sender: Any = None, **_: Any) -> None:
+    """The main process of a worker says it is alive and reconciles (``worker.liveness``)."""
+    from worker.liveness import WorkerLiveness
+
+    hostname = getattr(sender, "hostname", None) or f"pid-{os.getpid()}"
+    thread = WorkerLiveness(get_settings(), hostname)
+    thread.start()
+    _liveness.append(thread)
+
+
+@signals.worker_shutdown.connect
+def _stop_liveness(**_: Any) -> None:
+    while _liveness:
+        _liveness.pop().stop()
+
+
 app = make_celery()
 """For ``celery -A worker.celery_app worker``; configured from the environment on first use."""

@@ -13,6 +13,7 @@ import mvs
 from api_schemas.health import Check, Health, Readiness
 from api_schemas.jobs import JobOptions, JobParams
 from api_schemas.jobs import UploadLimits as UploadLimitsOut
+from service import jobs
 from service.api.deps import OwnerDep, ServicesDep, get_metrics_owner
 from service.api.problems import PROBLEM_RESPONSES
 from service.queues import CeleryQueue
@@ -31,7 +32,9 @@ def healthz() -> Health:
     summary="Database, object storage and broker answer",
     description="`database`: the job store answers a query; `storage`: the object storage answers a "
     "lookup; `broker`: the queue can take jobs (Redis for Celery; the in-process executor is running). "
-    "503 with the same body when one of them does not, its `detail` saying why.",
+    "503 with the same body when one of them does not, its `detail` saying why. `workers` says whether "
+    "a worker was seen within the stale time ('no worker has been seen for N s'); it does not make the "
+    "API unready.",
     responses={503: {"model": Readiness, "description": "A dependency does not answer."}},
 )
 def readyz(services: ServicesDep) -> Response:
@@ -51,7 +54,9 @@ def readyz(services: ServicesDep) -> Response:
             reason = (str(exc).strip().splitlines() or [""])[0][:500]
             checks[name] = Check(ok=False, detail=f"{what}: {type(exc).__name__}: {reason}")
     ready = all(c.ok for c in checks.values())
-    body = Readiness(status="ready" if ready else "not ready", checks=checks)
+    notice = jobs.worker_notice(services)
+    workers = Check(ok=notice is None, detail=notice or "a worker was seen within the stale time")
+    body = Readiness(status="ready" if ready else "not ready", checks=checks, workers=workers)
     return JSONResponse(body.model_dump(), status_code=200 if ready else 503)
 
 
