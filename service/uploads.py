@@ -480,8 +480,9 @@ def parse_params_json(text: str | None) -> dict[str, object]:
         ) from None
     except RecursionError:
         raise InvalidRequest("the 'params' field is nested too deeply to be job parameters") from None
-    except ValueError as exc:  # e.g. an integer of more than 4300 digits
-        raise InvalidRequest(f"the 'params' field holds a value that cannot be read: {exc}") from None
+    except ValueError as exc:  # Python reads integers of at most 4300 digits
+        what = "a number of more than 4300 digits" if "digits" in str(exc) else f"a value that cannot be read ({exc})"
+        raise InvalidRequest(f"the 'params' field holds {what}; no job parameter takes that") from None
     if not isinstance(value, dict):
         raise InvalidRequest(f"the 'params' field must be a JSON object, got {type(value).__name__}")
     return value

@@ -176,7 +176,7 @@ def test_a_huge_last_event_id_starts_the_stream_over(client: TestClient, scene_z
 
 HOSTILE_PARAMS = [
     ("[" * 10000, "nested too deeply"),
-    ('{"max_dim": ' + "9" * 5000 + "}", "cannot be read: Exceeds the limit (4300 digits)"),
+    ('{"max_dim": ' + "9" * 5000 + "}", "holds a number of more than 4300 digits; no job parameter takes that"),
     ('{"max_dim": "' + "9" * 5000 + '"}', "params.max_dim"),
     ('{"a": ' * 5000 + "1" + "}" * 5000, "nested too deeply"),
 ]
