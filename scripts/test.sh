@@ -4,4 +4,5 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 .venv/bin/ruff check .
-.venv/bin/python -m pytest -m "not slow" -q "$@"
+# The default suite: no slow, stack or chaos tests (.ci/run runs those); see README "The tests".
+.venv/bin/python -m pytest -m "not slow and not stack and not chaos" -q "$@"

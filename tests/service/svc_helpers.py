@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import tarfile
 import time
 import uuid
@@ -19,6 +20,10 @@ from service.settings import Settings
 LOCAL_CLIENT = ("127.0.0.1", 50000)
 """A client address on this machine (the TestClient default, "testclient", counts as remote)."""
 SCENE_SIZE = (64, 48)
+WAIT_BUDGET = float(os.environ.get("NR2_TEST_WAIT_SECONDS", "900"))
+"""Seconds a wait for an event (a process ready, a status reached) may take before the test fails.
+Waits return as soon as the event happens, so a large budget costs nothing on a fast machine and
+holds on a loaded one."""
 
 
 def make_settings(tmp_path: Path, **overrides: object) -> Settings:
@@ -107,7 +112,7 @@ def upload(
     )
 
 
-def wait_until(condition: Callable[[], bool], timeout: float = 30.0, interval: float = 0.05) -> None:
+def wait_until(condition: Callable[[], bool], timeout: float = WAIT_BUDGET, interval: float = 0.05) -> None:
     """Poll until ``condition()`` holds; fail the test after ``timeout`` seconds."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

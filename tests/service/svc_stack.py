@@ -15,8 +15,12 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
+from svc_helpers import WAIT_BUDGET
+
+__all__ = ["WAIT_BUDGET"]
 
 REDIS_URL = os.environ.get("NR2_TEST_REDIS_URL", "redis://127.0.0.1:6379/11")
+
 VENV_BIN = Path(sys.executable).parent
 S3_CREDENTIALS = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
 

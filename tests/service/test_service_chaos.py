@@ -22,7 +22,17 @@ from pathlib import Path
 import httpx
 import pytest
 from svc_helpers import pg_schema_url, scene_dir, scene_files, zip_bytes
-from svc_stack import REDIS_URL, VENV_BIN, Process, free_port, process_env, redis_available, unique_queue, wait_for
+from svc_stack import (
+    REDIS_URL,
+    VENV_BIN,
+    WAIT_BUDGET,
+    Process,
+    free_port,
+    process_env,
+    redis_available,
+    unique_queue,
+    wait_for,
+)
 
 from service.settings import Settings
 from service.storage import ObjectStorage
@@ -31,8 +41,7 @@ from service.store.jobstore import JobStore
 
 pytestmark = pytest.mark.chaos
 
-BUDGET = 900.0
-"""Seconds any one wait may take before the test fails (it returns as soon as the event happens)."""
+BUDGET = WAIT_BUDGET
 VIEWS = 8
 PARAMS = {"num_depth": 16, "max_dim": 64, "num_src": 2}
 TARGETS = ("worker", "worker-child", "api", "worker+api")

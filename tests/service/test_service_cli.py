@@ -9,7 +9,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from svc_stack import VENV_BIN, Process, free_port, http_ready, process_env, wait_for
+from svc_stack import VENV_BIN, WAIT_BUDGET, Process, free_port, http_ready, process_env, wait_for
 from typer.testing import CliRunner
 
 from nr2_cli.app import build_app
@@ -86,7 +86,7 @@ def test_serve_binds_localhost_and_is_open_until_a_key_exists(
     server = Process("serve", [str(VENV_BIN / "nr2"), "serve"], server_env, tmp_path)
     base = f"http://127.0.0.1:{port}"
     try:
-        wait_for(lambda: http_ready(f"{base}/healthz"), 60, "nr2 serve to answer", 0.2, (server,))
+        wait_for(lambda: http_ready(f"{base}/healthz"), WAIT_BUDGET, "nr2 serve to answer", 0.2, (server,))
         assert listening_addresses(port) == {"127.0.0.1"}, "the embedded default must bind localhost only"
         assert f"nr2 API on http://127.0.0.1:{port} (queue inprocess)" in server.log()
         assert "warning" not in server.log()

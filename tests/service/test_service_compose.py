@@ -26,6 +26,7 @@ from svc_helpers import pg_schema_url, scene_dir, scene_files, zip_bytes
 from svc_stack import (
     REDIS_URL,
     VENV_BIN,
+    WAIT_BUDGET,
     Process,
     free_port,
     http_ready,
@@ -155,9 +156,9 @@ def test_compose_stack_mirrored(tmp_path: Path, pg_database: str, tiny_checkpoin
         replacement = None
         try:
             base = f"http://127.0.0.1:{port}"
-            wait_for(lambda: http_ready(f"{base}/readyz"), 60, "the API to be ready", 0.2, (api,))
+            wait_for(lambda: http_ready(f"{base}/readyz"), WAIT_BUDGET, "the API to be ready", 0.2, (api,))
             assert healthcheck(services["api"], api_env, port) == 0
-            wait_for(lambda: "ready" in worker.log(), 60, "the worker to start", 0.2, (worker,))
+            wait_for(lambda: "ready" in worker.log(), WAIT_BUDGET, "the worker to start", 0.2, (worker,))
             assert healthcheck(services["worker"], process_env(worker_env), port) == 0
 
             archive = zip_bytes(scene_files(scene_dir(tmp_path / "scene", views=8, size=(128, 96))))
@@ -171,7 +172,7 @@ def test_compose_stack_mirrored(tmp_path: Path, pg_database: str, tiny_checkpoin
             # compose restarts it; the API's reconciler re-queues the stalled job.
             wait_for(
                 lambda: httpx.get(f"{base}/jobs/{job_id}").json()["views_done"] >= 1,
-                60,
+                WAIT_BUDGET,
                 "a stored view",
                 0.02,
                 (api, worker),
@@ -185,7 +186,7 @@ def test_compose_stack_mirrored(tmp_path: Path, pg_database: str, tiny_checkpoin
                 lambda: (lambda j: j if j["status"] in ("succeeded", "failed") else None)(
                     httpx.get(f"{base}/jobs/{job_id}").json()
                 ),
-                120,
+                WAIT_BUDGET,
                 "the job to finish after the worker restart",
                 0.2,
                 (api, replacement),

@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from fastapi.testclient import TestClient
-from svc_helpers import LOCAL_CLIENT, make_settings, scene_dir, scene_files, upload, wait_until, zip_bytes
+from svc_helpers import LOCAL_CLIENT, WAIT_BUDGET, make_settings, scene_dir, scene_files, upload, wait_until, zip_bytes
 
 from service.api.app import create_app
 from service.context import build_services
@@ -33,14 +33,14 @@ def test_in_process_executor_runs_jobs(tmp_path: Path, tiny_checkpoint: Path) ->
             etas.extend(j["eta_seconds"] for j in jobs if j["status"] == "running" and 1 <= j["views_done"] < 3)
             return all(j["status"] in ("succeeded", "failed") for j in jobs)
 
-        wait_until(done, timeout=120, interval=0.02)
+        wait_until(done, timeout=WAIT_BUDGET, interval=0.02)
         for job_id in ids:
             job = client.get(f"/jobs/{job_id}").json()
             assert job["status"] == "succeeded", job["error"]
             assert job["eta_seconds"] == 0.0 and job["timings"]["mean_view_seconds"] > 0
         assert seen == sorted(seen), "percent went down"
         assert etas and all(eta is not None and eta >= 0 for eta in etas), "no ETA once a view was measured"
-        wait_until(services.queue.idle, timeout=10)
+        wait_until(services.queue.idle, timeout=WAIT_BUDGET)
 
 
 def test_restart_resumes_queued_and_stalled_jobs(tmp_path: Path, tiny_checkpoint: Path) -> None:
@@ -61,5 +61,5 @@ def test_restart_resumes_queued_and_stalled_jobs(tmp_path: Path, tiny_checkpoint
                 reconcile(client.app.state.services)
             return all(s == "succeeded" for s in states)
 
-        wait_until(finished, timeout=120, interval=0.1)
+        wait_until(finished, timeout=WAIT_BUDGET, interval=0.1)
         assert client.get(f"/jobs/{running}").json()["attempts"] == 2

@@ -8,7 +8,7 @@ import time
 from datetime import UTC, datetime, timedelta
 
 from fastapi.testclient import TestClient
-from svc_helpers import LOCAL_CLIENT, make_settings, upload, wait_until
+from svc_helpers import LOCAL_CLIENT, WAIT_BUDGET, make_settings, upload, wait_until
 
 from api_schemas.jobs import JobStatus
 from service.api.app import create_app
@@ -107,7 +107,7 @@ def test_the_api_process_cleans_up_on_its_own(tmp_path, scene_zip: bytes, engine
             def gone() -> bool:
                 return all(client.get(f"/jobs/{j}").status_code == 404 for j in (finished, abandoned))
 
-            wait_until(gone, timeout=30, interval=0.1)
+            wait_until(gone, timeout=WAIT_BUDGET, interval=0.1)
             assert services.storage.list("") == []
             assert not services.store.exists(finished) and not services.store.exists(abandoned)
     finally:

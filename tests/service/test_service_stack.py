@@ -19,6 +19,7 @@ from svc_stack import (
     REDIS_URL,
     S3_CREDENTIALS,
     VENV_BIN,
+    WAIT_BUDGET,
     Process,
     moto_s3,
     process_env,
@@ -66,7 +67,9 @@ def stack(tmp_path: Path, pg_database: str, tiny_checkpoint: Path, monkeypatch: 
         worker = Process("worker", [str(VENV_BIN / "nr2"), "worker"], process_env(env | S3_CREDENTIALS), tmp_path)
         try:
             with TestClient(create_app(settings, maintenance=False), client=LOCAL_CLIENT) as client:
-                wait_for(lambda: "ready" in worker.log(), 60, "the Celery worker to start", processes=(worker,))
+                wait_for(
+                    lambda: "ready" in worker.log(), WAIT_BUDGET, "the Celery worker to start", processes=(worker,)
+                )
                 yield client, worker
         finally:
             worker.stop()
@@ -123,7 +126,7 @@ def test_real_stack_end_to_end_and_a_killed_worker(stack, tmp_path: Path) -> Non
     store = client.app.state.services.store
     pid_of_runner = wait_for(
         lambda: (lambda j: j.worker if j.status == "running" and 1 <= j.views_done <= 4 else None)(store.get(second)),
-        60,
+        WAIT_BUDGET,
         "the second job to store a view",
         interval=0.02,
         processes=(worker,),
@@ -135,7 +138,7 @@ def test_real_stack_end_to_end_and_a_killed_worker(stack, tmp_path: Path) -> Non
 
     final = wait_for(
         lambda: (lambda j: j if j["status"] in ("succeeded", "failed") else None)(client.get(f"/jobs/{second}").json()),
-        90,
+        WAIT_BUDGET,
         "the killed job to finish",
         interval=0.2,
         processes=(worker,),
