@@ -1,6 +1,9 @@
 """Prometheus metrics of the service: jobs by status, queue length and view times read from the
 job store at scrape time (so every API replica reports the same numbers, whichever worker ran
-the jobs), and the latency of this process's HTTP requests."""
+the jobs), and the latency of this process's HTTP requests.
+
+``nr2_jobs`` counts the jobs of the caller's key only (a key never learns how many jobs other keys
+have); with ``NR2_PUBLIC_METRICS`` (an anonymous scraper the operator allowed) it counts every job."""
 
 from __future__ import annotations
 
@@ -17,13 +20,16 @@ HTTP_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 3
 
 
 class _StoreCollector(Collector):
-    def __init__(self, services: Callable[[], Services]) -> None:
+    def __init__(self, services: Callable[[], Services], owner: str | None) -> None:
         self.services = services
+        self.owner = owner
 
     def collect(self) -> Iterator[Metric]:
         services = self.services()
-        jobs = GaugeMetricFamily("nr2_jobs", "Jobs in the store by status.", labels=["status"])
-        for status, count in sorted(services.store.counts_by_status().items()):
+        jobs = GaugeMetricFamily(
+            "nr2_jobs", "Jobs by status (the caller's, or all for a public scrape).", labels=["status"]
+        )
+        for status, count in sorted(services.store.counts_by_status(self.owner).items()):
             jobs.add_metric([status], count)
         yield jobs
         length = services.queue.length()
@@ -41,6 +47,7 @@ class ServiceMetrics:
     """One registry per app (tests build many apps in one process)."""
 
     def __init__(self, services: Callable[[], Services]) -> None:
+        self.services = services
         self.registry = CollectorRegistry()
         self.http_seconds = Histogram(
             "nr2_http_request_duration_seconds",
@@ -49,7 +56,9 @@ class ServiceMetrics:
             buckets=HTTP_BUCKETS,
             registry=self.registry,
         )
-        self.registry.register(_StoreCollector(services))
 
-    def render(self) -> bytes:
-        return generate_latest(self.registry)
+    def render(self, owner: str | None = None) -> bytes:
+        """The metrics text; job counts of ``owner`` alone (None: every owner)."""
+        store = CollectorRegistry()
+        store.register(_StoreCollector(self.services, owner))
+        return generate_latest(store) + generate_latest(self.registry)

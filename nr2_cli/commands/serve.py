@@ -13,6 +13,9 @@ from nr2_cli.output import emit_json, info, result
 from service.errors import NotFound, ServiceConfigError, ServiceError
 from service.settings import QueueKind, Settings, get_settings, redacted_url
 
+LOCAL_OWNER = "local"
+"""The owner of jobs submitted while no key existed (``service.api.deps.LOCAL_OWNER``)."""
+
 EXIT_SERVICE = 20
 EXIT_NOT_FOUND = 21
 
@@ -136,6 +139,26 @@ def keys_create(
         return
     result(secret)
     info(f"created key {row.id} ({row.name}); store it now, it is not shown again")
+    _warn_about_local_jobs(row.id)
+
+
+def _job_store():  # noqa: ANN202 - service.store.jobstore.JobStore
+    from service.store.db import Database
+    from service.store.jobstore import JobStore
+
+    db = Database(load_settings().resolved_database_url)
+    db.migrate()
+    return JobStore(db)
+
+
+def _warn_about_local_jobs(key_id: str) -> None:
+    """Jobs submitted before the first key belong to ``local``, which no key sees."""
+    hidden = _job_store().count_owned(LOCAL_OWNER)
+    if hidden:
+        info(
+            f"warning: {hidden} job(s) submitted without a key (owner {LOCAL_OWNER!r}) are hidden from every key "
+            f"now; give them to this key with `nr2 keys adopt {key_id}`"
+        )
 
 
 @keys_app.command("list")
@@ -159,11 +182,43 @@ def keys_revoke(
     as_json: bool = typer.Option(False, "--json", help="Print the key as JSON."),
 ) -> None:
     """Revoke a key: its requests are refused from now on."""
-    row = _key_store(load_settings()).revoke(key_id)
+    store = _key_store(load_settings())
+    row = store.revoke(key_id)
+    if not any(k.revoked_at is None for k in store.list()):
+        info(
+            "warning: no active key is left: the server now refuses every request (revoked keys keep it "
+            "closed, it does not fall back to serving without a key); create one with `nr2 keys create NAME` "
+            f"and give it the jobs of {row.id} with `nr2 keys adopt NEW_ID --from {row.id}`"
+        )
     if as_json:
         emit_json(_key_dict(row))
         return
     result(f"revoked {row.id} ({row.name})")
+
+
+@keys_app.command("adopt")
+def keys_adopt(
+    key_id: str = typer.Argument(..., help="The key that gets the jobs (from nr2 keys list)."),
+    source: str = typer.Option(
+        LOCAL_OWNER, "--from", help="Whose jobs: 'local' (submitted before any key existed) or a revoked key's id."
+    ),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+) -> None:
+    """Give the jobs of another owner to a key: those submitted without a key, or a revoked key's."""
+    keys = {k.id: k for k in _key_store(load_settings()).list()}
+    target = keys.get(key_id)
+    if target is None or target.revoked_at is not None:
+        state = "is revoked" if target is not None else "does not exist"
+        raise typer.BadParameter(
+            f"key {key_id!r} {state}; adopt into an active key (nr2 keys list)", param_hint="KEY_ID"
+        )
+    if source != LOCAL_OWNER and source not in keys:
+        raise typer.BadParameter(f"no key {source!r} and not {LOCAL_OWNER!r}", param_hint="--from")
+    moved = _job_store().reassign_owner(source, key_id)
+    if as_json:
+        emit_json({"key": key_id, "from": source, "jobs": moved})
+        return
+    result(f"{moved} job(s) of {source} now belong to key {key_id} ({target.name})")
 
 
 def register(app: typer.Typer) -> None:

@@ -11,6 +11,7 @@ from fastapi import FastAPI
 import mvs
 from api_schemas.jobs import JobCreate
 from api_schemas.problems import Problem
+from service.api.docs_ui import install_docs
 from service.api.middleware import BodyLimitMiddleware, JobContextMiddleware, MetricsMiddleware
 from service.api.problems import INTERNAL_ERROR, install_problem_handlers
 from service.api.routes import events, jobs, results, system
@@ -68,7 +69,10 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
         version=mvs.__version__,
         description=DESCRIPTION,
         lifespan=lifespan,
+        docs_url=None,  # served from the package by install_docs, not from a CDN
+        redoc_url=None,
     )
+    install_docs(app)
     app.state.metrics = ServiceMetrics(lambda: app.state.services)
     install_problem_handlers(app)
     app.add_middleware(BodyLimitMiddleware, settings=lambda: app.state.services.settings)

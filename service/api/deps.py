@@ -73,11 +73,12 @@ def get_owner(
 OwnerDep = Annotated[str, Depends(get_owner)]
 
 
-def get_metrics_owner(request: Request, services: ServicesDep) -> None:
-    """/metrics needs a key like any route, unless ``public_metrics`` is set."""
+def get_metrics_owner(request: Request, services: ServicesDep) -> str | None:
+    """/metrics needs a key like any route, unless ``public_metrics`` is set; the owner whose jobs
+    it counts (None: a public scrape, every job)."""
     if services.settings.public_metrics:
-        return
-    get_owner(
+        return None
+    return get_owner(
         request,
         services,
         request.headers.get("x-api-key"),

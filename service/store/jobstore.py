@@ -417,11 +417,37 @@ class JobStore:
                 .all()
             )
 
-    def counts_by_status(self) -> dict[str, int]:
+    def count_owned(self, owner: str) -> int:
+        """Jobs of ``owner`` that are not deleted."""
         with self.db.read() as session:
-            rows = session.execute(
-                select(JobRow.status, func.count()).where(JobRow.deleted_at.is_(None)).group_by(JobRow.status)
-            ).all()
+            return int(
+                session.execute(
+                    select(func.count()).where(JobRow.owner == owner, JobRow.deleted_at.is_(None))
+                ).scalar_one()
+            )
+
+    def reassign_owner(self, old: str, new: str) -> int:
+        """Give every job of ``old`` to ``new`` (``nr2 keys adopt``); returns how many moved.
+
+        Raises:
+            Conflict: both owners used the same Idempotency-Key (nothing moved).
+        """
+        from sqlalchemy import update
+
+        try:
+            with self.db.write() as session:
+                moved = session.execute(update(JobRow).where(JobRow.owner == old).values(owner=new))
+                return int(moved.rowcount or 0)
+        except IntegrityError:
+            raise Conflict(f"jobs of {old!r} and {new!r} share an Idempotency-Key; nothing was moved") from None
+
+    def counts_by_status(self, owner: str | None = None) -> dict[str, int]:
+        """Jobs by status: of ``owner`` alone, or of every owner (None)."""
+        query = select(JobRow.status, func.count()).where(JobRow.deleted_at.is_(None))
+        if owner is not None:
+            query = query.where(JobRow.owner == owner)
+        with self.db.read() as session:
+            rows = session.execute(query.group_by(JobRow.status)).all()
         counts = {s.value: 0 for s in JobStatus}
         counts.update({status: int(n) for status, n in rows})
         return counts

@@ -62,15 +62,15 @@ def readyz(services: ServicesDep) -> Response:
 
 @router.get(
     "/metrics",
-    summary="Prometheus metrics (jobs by status, queue length, view seconds, HTTP latency)",
+    summary="Prometheus metrics (the caller's jobs by status, queue length, view seconds, HTTP latency)",
     response_class=Response,
     responses={
         200: {"content": {CONTENT_TYPE_LATEST: {}}, "description": "Prometheus text format."},
         401: PROBLEM_RESPONSES[401],
     },
 )
-def metrics(request: Request, _: Annotated[None, Depends(get_metrics_owner)]) -> Response:
-    return Response(request.app.state.metrics.render(), media_type=CONTENT_TYPE_LATEST)
+def metrics(request: Request, owner: Annotated[str | None, Depends(get_metrics_owner)]) -> Response:
+    return Response(request.app.state.metrics.render(owner), media_type=CONTENT_TYPE_LATEST)
 
 
 @router.get(
