@@ -31,6 +31,7 @@ from sqlalchemy.orm import Session
 
 from api_schemas.jobs import STAGE_PERCENT, JobStage, JobStatus
 from service.errors import Conflict, IdempotencyMismatch, InvalidUpload, NotFound, PayloadTooLarge
+from service.redaction import public_text
 from service.store.db import Database
 from service.store.tables import ArtifactRow, JobFileRow, JobLogRow, JobRow, JobViewRow
 
@@ -121,6 +122,8 @@ class JobStore:
         self._touch(row, now)
 
     def _log(self, session: Session, row: JobRow, level: str, message: str, now: datetime) -> None:
+        # Clients read the log: no absolute server path in it (service.redaction).
+        message = public_text(message)
         session.add(JobLogRow(job_id=row.id, seq=row.log_count, time=now, level=level, message=message))
         row.log_count += 1
 
@@ -675,7 +678,7 @@ class JobStore:
             row = self._own(session, job_id, worker)
             self._move(row, status, now)
             row.stage = JobStage.done.value
-            row.error = error
+            row.error = public_text(error) if error is not None else None
             if status == JobStatus.succeeded:
                 row.percent = 100.0
             self._set_timing(row, **timings)

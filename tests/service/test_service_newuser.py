@@ -81,3 +81,27 @@ def test_adopting_from_an_unknown_owner_is_refused(env: dict[str, str], source: 
     key_id = created.stdout.strip().split("_")[1]
     refused = run("keys", "adopt", key_id, "--from", source)
     assert refused.exit_code != 0 and "no key 'nobody'" in refused.output
+
+
+def test_job_logs_and_errors_hold_no_absolute_server_path(
+    client: TestClient, services: Services, scene_zip: bytes
+) -> None:
+    from api_schemas.jobs import JobStatus
+
+    job_id = upload(client, scene_zip, {"num_depth": 16}).json()["id"]
+    work = services.settings.resolved_work_dir.resolve()
+    scratch = work / "jobs" / job_id
+    services.store.log(job_id, "warning", f"read {scratch}/scene/images/00000001.png with {work}/cache/x.bin")
+    services.store.claim(job_id, "w1", max_attempts=3, stale_after_seconds=10)
+    services.store.finish(
+        job_id,
+        "w1",
+        JobStatus.failed,
+        retention_seconds=100,
+        error=f"SceneError: {scratch}/scene/cams/00000001_cam.txt: bad; wrote {scratch}/out/points.ply",
+    )
+    job = client.get(f"/jobs/{job_id}").json()
+    assert job["error"] == "SceneError: cams/00000001_cam.txt: bad; wrote results/points.ply"
+    lines = [line["message"] for line in client.get(f"/jobs/{job_id}/log").json()["lines"]]
+    assert "read images/00000001.png with …/x.bin" in lines
+    assert not any(str(work) in text for text in [*lines, job["error"]])

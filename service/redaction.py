@@ -1,0 +1,24 @@
+"""Absolute server paths never leave the server: job log lines and job errors (which clients read)
+name files relative to the scene (``images/00000003.png``) or the results (``results/depths/...``),
+and any other absolute path by its last component.
+
+>>> public_text("/var/lib/nr2/work/jobs/0123456789abcdef0123456789abcdef/scene/cams/00000001_cam.txt: bad")
+'cams/00000001_cam.txt: bad'
+>>> public_text("wrote /var/lib/nr2/work/jobs/0123456789abcdef0123456789abcdef/out/points.ply")
+'wrote results/points.ply'
+>>> public_text("cannot open /opt/nr2/weights/nr2.pt (see http://x.org/a/b)")
+'cannot open …/nr2.pt (see http://x.org/a/b)'
+"""
+
+from __future__ import annotations
+
+import re
+
+_JOB_FOLDER = re.compile(r"(?<![\w/.:~-])/(?:[^\s'\"/]+/)*jobs/[0-9a-f]{32}/(scene|out)(?:/|(?=[\s'\":,;)]|$))")
+_ABSOLUTE = re.compile(r"(?<![\w/.:~-])/(?:[^\s'\"/:,;()]+/)+(?=[^\s'\"/:,;()]+)")
+
+
+def public_text(text: str) -> str:
+    """``text`` with the job folders made relative and other absolute paths cut to their last part."""
+    text = _JOB_FOLDER.sub(lambda m: "" if m.group(1) == "scene" else "results/", text)
+    return _ABSOLUTE.sub("…/", text)
