@@ -15,8 +15,11 @@ import typer
 from rich.markup import escape
 from typer._click.exceptions import ClickException as TyperClickException
 
+from nr2_cli import help_text
 from nr2_cli.errors import classify
-from nr2_cli.output import info
+from nr2_cli.output import emit_json, info
+
+help_text.install()
 
 # Command modules, each defining register(app: typer.Typer), with the command names they add.
 COMMANDS: dict[str, tuple[str, ...]] = {
@@ -75,15 +78,33 @@ def main() -> None:
         info("aborted")
         sys.exit(130)
     except (TyperClickException, click.ClickException) as exc:  # typer 0.29 carries its own copy of click
+        if wants_json(sys.argv[1:]):
+            _json_error("usage", exc.format_message(), exc.exit_code)
         exc.show()
         sys.exit(exc.exit_code)
     except Exception as exc:  # noqa: BLE001 - the one place that turns errors into exit codes
         known = classify(exc)
         if _state["debug"]:
             raise
+        code, label = known if known is not None else (1, "unexpected error")
+        if wants_json(sys.argv[1:]):
+            _json_error(label, str(exc), code, None if known is not None else type(exc).__name__)
         if known is None:
             info(f"error: {type(exc).__name__}: {escape(str(exc))} (run with --debug for a traceback)")
             sys.exit(1)
-        code, label = known
         info(f"error ({label}): {escape(str(exc))}")
         sys.exit(code)
+
+
+def wants_json(argv: Sequence[str]) -> bool:
+    """``--json`` was given: errors are then printed as JSON on stdout, like results."""
+    return "--json" in argv[: argv.index("--")] if "--" in argv else "--json" in argv
+
+
+def _json_error(kind: str, message: str, code: int, exception: str | None = None) -> None:
+    """``{"error": {"kind", "message", "exit_code"}}`` on stdout, then exit with ``code``."""
+    body: dict[str, object] = {"kind": kind, "message": message, "exit_code": code}
+    if exception is not None:
+        body["exception"] = exception
+    emit_json({"error": body})
+    sys.exit(code)

@@ -46,6 +46,7 @@ from nr2_client.errors import (
     ServerError,
     ServerUnreachable,
 )
+from nr2_client.retry import gives_up
 
 CHUNK = 256 * 1024
 USER_AGENT = "nr2-client"
@@ -211,7 +212,7 @@ class Nr2Client:
                 )
                 response = self._http.send(request, stream=stream)
             except httpx.TransportError as exc:
-                if last:
+                if gives_up(policy, attempt, exc):
                     raise self._unreachable(exc, attempt) from exc
                 wait = policy.delay(attempt)
                 self._notify(f"{type(exc).__name__}: {exc}", wait)
@@ -377,7 +378,7 @@ class Nr2Client:
                     self._fetch_into(job_id, artifact, part, set_done)
                     break
                 except httpx.TransportError as exc:
-                    if attempt == policy.attempts:
+                    if gives_up(policy, attempt, exc):
                         raise self._unreachable(exc, attempt) from exc
                     wait = policy.delay(attempt)
                     self._notify(f"download of {artifact.name} interrupted ({type(exc).__name__})", wait)

@@ -30,6 +30,9 @@ class RetryPolicy:
         jitter: each wait is scaled by a random factor in [1 - jitter, 1 + jitter], so that many
             clients do not retry in step.
         statuses: the HTTP statuses that are retried.
+        connect_attempts: tries while the server refuses the connection or cannot be resolved
+            (nothing listens there: fail within a second instead of after every wait); broken
+            connections and timeouts of a server that answered get ``attempts``.
     """
 
     attempts: int = 6
@@ -37,10 +40,11 @@ class RetryPolicy:
     max_seconds: float = 20.0
     jitter: float = 0.25
     statuses: frozenset[int] = field(default=RETRY_STATUSES)
+    connect_attempts: int = 2
 
     def __post_init__(self) -> None:
-        if self.attempts < 1:
-            raise ConfigError(f"retry attempts must be >= 1, got {self.attempts}")
+        if self.attempts < 1 or self.connect_attempts < 1:
+            raise ConfigError(f"retry attempts must be >= 1, got {self.attempts} (connect: {self.connect_attempts})")
         if self.base_seconds < 0 or self.max_seconds < self.base_seconds:
             raise ConfigError(
                 f"retry waits need 0 <= base <= max, got base {self.base_seconds} s and max {self.max_seconds} s"
@@ -62,6 +66,15 @@ class RetryPolicy:
         wait = min(self.base_seconds * 2 ** (attempt - 1), self.max_seconds)
         factor = 1.0 + (rng or random).uniform(-self.jitter, self.jitter)
         return wait * factor
+
+
+def gives_up(policy: RetryPolicy, attempt: int, exc: Exception) -> bool:
+    """True when try number ``attempt`` that failed with the transport error ``exc`` is the last."""
+    import httpx
+
+    if isinstance(exc, httpx.ConnectError) and attempt >= policy.connect_attempts:
+        return True
+    return attempt >= policy.attempts
 
 
 def parse_retry_after(value: str | None, now: datetime | None = None) -> float | None:

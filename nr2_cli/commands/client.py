@@ -73,14 +73,14 @@ CLIENT_EXIT_CODES: list[tuple[type[BaseException], int, str]] = [
 """Failure kind -> exit code (0 success, 2 usage, 3 bad scene as found by the local check)."""
 register_errors(CLIENT_EXIT_CODES)
 
-SERVER = typer.Option(None, "--server", envvar=SERVER_ENV, help="API base URL [default: http://127.0.0.1:8000].")
+SERVER = typer.Option(None, "--server", envvar=SERVER_ENV, help="API base URL (default http://127.0.0.1:8000).")
 API_KEY = typer.Option(None, "--api-key", envvar=API_KEY_ENV, help="API key (sent as X-API-Key).", show_default=False)
 JSON = typer.Option(False, "--json", help="Print the result as JSON (no progress bars).")
 WHAT = typer.Option(
     None,
     "--what",
     help="Results to download, comma-separated: pointcloud, depth, confidence, cameras, previews, metrics, "
-    f"other or all [default: {','.join(DEFAULT_WHAT)}].",
+    f"other or all (default {','.join(DEFAULT_WHAT)}).",
 )
 POLL = typer.Option(1.0, "--poll", min=0.05, help="Seconds between two looks at the job.")
 TIMEOUT = typer.Option(None, "--timeout", min=0.0, help="Stop waiting after this many seconds (the job goes on).")
@@ -280,23 +280,29 @@ def submit_cmd(
     params = parse_params(param)
     if out is not None and not wait:
         raise typer.BadParameter("--out needs --wait (or run `nr2 download JOB --out DIR` later)", param_hint="--out")
-    with _client(server, api_key) as client, _bytes_bar(as_json) as bar:
-        task = bar.add_task("upload", total=None)
+    bar = _bytes_bar(as_json)
+    task = bar.add_task("upload", total=None)
 
-        def on_plan(plan: UploadPlan) -> None:
-            bar.update(task, total=plan.bytes_to_send)
+    def on_plan(plan: UploadPlan) -> None:
+        # The bar appears once the scene passed every local check and the server answered, never
+        # before a validation error.
+        bar.update(task, total=plan.bytes_to_send)
+        bar.start()
 
-        submitted = submit_scene(
-            client,
-            scene,
-            params,
-            resume=resume,
-            workers=workers,
-            on_plan=on_plan,
-            on_bytes=lambda n: bar.update(task, advance=n),
-            on_message=say,
-        )
-        bar.stop()
+    with _client(server, api_key) as client:
+        try:
+            submitted = submit_scene(
+                client,
+                scene,
+                params,
+                resume=resume,
+                workers=workers,
+                on_plan=on_plan,
+                on_bytes=lambda n: bar.update(task, advance=n),
+                on_message=say,
+            )
+        finally:
+            bar.stop()
         job = submitted.job
         data: dict = {"job": job.model_dump(mode="json")}
         if submitted.plan is not None:

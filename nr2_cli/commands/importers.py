@@ -28,9 +28,14 @@ MARGIN = typer.Option(
     None, "--margin", help="Relative depth-range margin (default 0.25 around point percentiles, 0.02 around a box)."
 )
 BBOX = typer.Option(
-    None, "--bbox", help="World bounding box XMIN YMIN ZMIN XMAX YMAX ZMAX: depth ranges from its corners."
+    None,
+    "--bbox",
+    metavar="XMIN YMIN ZMIN XMAX YMAX ZMAX",
+    help="World bounding box: depth ranges from its corners.",
 )
-DEPTH_RANGE = typer.Option(None, "--depth-range", help="One depth range MIN MAX for every view.")
+DEPTH_RANGE = typer.Option(
+    None, "--depth-range", metavar="MIN MAX", help="One depth range for every view, e.g. --depth-range 4 15."
+)
 NUM_DEPTH = typer.Option(DEFAULT_NUM_DEPTH, "--num-depth", help="Plane count written on the cameras' depth lines.")
 FORCE = typer.Option(False, "--force", help="Replace the destination when it holds an earlier import.")
 JSON = typer.Option(False, "--json", help="Print the import summary as JSON.")
