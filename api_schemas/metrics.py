@@ -112,6 +112,9 @@ class ReconstructionMetrics(_Strict):
     fusion: FusionSettings | None = Field(description="Fusion settings (null: not fused).")
     depth: DepthMetrics | None = Field(description="Depth errors pooled over all views (pixel-weighted).")
     points: PointMetrics | None = Field(description="Point-cloud errors, when a ground-truth cloud exists.")
+    warnings: list[str] = Field(
+        default_factory=list, description="What looks wrong with the result (an empty point cloud...), likely causes."
+    )
 
 
 def schema_text() -> str:

@@ -28,6 +28,7 @@ from mvs.io.cams import write_cam
 from mvs.io.layout import ViewFiles, view_done, view_files
 from mvs.io.pfm import write_pfm
 from mvs.metrics import compute_metrics
+from mvs.metrics.report import METRICS_FILE, write_metrics
 from mvs.model.checkpoint import load_model
 from mvs.model.nr2net import NR2Net
 from mvs.previews import write_view_previews
@@ -245,6 +246,16 @@ class ReconstructResult:
         }
 
 
+EMPTY_CLOUD_WARNING = (
+    "the fused point cloud is empty (0 points): no pixel passed the fusion's consistency checks. Likely causes: "
+    "the depth range of the cameras (the last line of each cams/*_cam.txt) does not contain the scene; the "
+    "cameras are not world-to-camera extrinsics with intrinsics for the images as stored; the source views in "
+    "pair.txt do not see what the reference view sees; or the fusion is too strict for this scene (try "
+    "fusion=fixed, more source views, or more views)"
+)
+"""Said in the CLI summary, the job log and ``metrics.json`` when fusion kept no point."""
+
+
 def reconstruct(
     scene_dir: str | os.PathLike,
     out_dir: str | os.PathLike,
@@ -276,9 +287,14 @@ def reconstruct(
     if progress:
         progress(ProgressEvent("fusion", total, total, message=f"fusing ({params.fusion})"))
     fusion = fuse_depth_dir(scene, out_dir, out_dir, FusionParams(mode=params.fusion, device=params.device))
+    warnings = [EMPTY_CLOUD_WARNING] if fusion.points == 0 else []
     if progress:
-        progress(ProgressEvent("metrics", total, total, message=f"{fusion.points} points in {fusion.seconds:.1f} s"))
+        summary = f"{fusion.points} points in {fusion.seconds:.1f} s"
+        progress(ProgressEvent("metrics", total, total, message=f"warning: {warnings[0]}" if warnings else summary))
     metrics = compute_metrics(scene, out_dir, fusion, view_seconds=report.view_seconds, depth_seconds=report.seconds)
+    if warnings:
+        metrics = metrics.model_copy(update={"warnings": warnings})
+        write_metrics(Path(out_dir) / METRICS_FILE, metrics)
     if progress:
         progress(ProgressEvent("done", total, total, message=f"point cloud {fusion.ply_path}"))
     return ReconstructResult(out_dir=Path(out_dir), depth=report, fusion=fusion, metrics=metrics)

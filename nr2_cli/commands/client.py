@@ -145,6 +145,7 @@ def metrics_lines(metrics: ReconstructionMetrics) -> list[str]:
     scene = metrics.scene
     missing = f" ({len(scene.missing_views)} without a depth map)" if scene.missing_views else ""
     lines = [f"views: {scene.views}{missing}", f"points: {scene.points if scene.points is not None else 'not fused'}"]
+    lines += [f"WARNING: {warning}" for warning in metrics.warnings]
     if scene.depth_seconds is not None:
         per_view = scene.depth_seconds / max(scene.views, 1)
         lines.append(f"depth time: {scene.depth_seconds:.1f} s ({per_view:.2f} s per view)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from nr2_cli.output import emit_json, info, result, stderr
@@ -80,6 +81,8 @@ def reconstruct_cmd(
         info(f"skipped {len(summary.depth.skipped)} view(s) already done: {summary.depth.skipped}")
     print_summary(summary.metrics, summary.fusion, out)
     result(f"point cloud: {summary.fusion.ply_path}")
+    for warning in summary.metrics.warnings:  # loud: an empty cloud is not a success to shrug at
+        info(f"[bold red]WARNING[/]: {escape(warning)}")
 
 
 def register(app: typer.Typer) -> None:
