@@ -572,7 +572,8 @@ def find_model(src: str | Path, image_dir: str | Path | None = None) -> tuple[Pa
     """
     src = Path(src)
     if not src.is_dir():
-        raise SceneError(f"{src}: not a folder (expected a COLMAP workspace or sparse model folder)")
+        what = "is a file, not a folder" if src.exists() else "no such folder"
+        raise SceneError(f"{src}: {what} (expected a COLMAP workspace or sparse model folder)")
     candidates = [src, src / "sparse", src / "sparse" / "0"]
     model_dir = next((c for c in candidates if c.is_dir() and _has_model(c)), None)
     if model_dir is None:

@@ -100,7 +100,8 @@ def read_strecha(src: str | Path, image_dir: str | Path | None = None) -> list[C
     """
     root = Path(src)
     if not root.is_dir():
-        raise SceneError(f"{root}: not a folder")
+        what = "is a file, not a folder of *.camera files" if root.exists() else "no such folder"
+        raise SceneError(f"{root}: {what}")
     cameras = sorted(root.rglob(f"*{CAMERA_SUFFIX}"), key=lambda p: p.name)
     if not cameras:
         raise SceneError(f"{root}: no *{CAMERA_SUFFIX} files found (expected e.g. 0000.jpg.camera per image)")

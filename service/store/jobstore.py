@@ -590,7 +590,7 @@ class JobStore:
             self._set_timing(row, **timings)
             self._touch(row, now)
             if message:
-                self._log(session, row, "info", message, now)
+                self._log(session, row, "warning" if message.startswith("warning:") else "info", message, now)
             return row
 
     def set_views_total(self, job_id: str, worker: str, views_total: int) -> None:
