@@ -86,11 +86,11 @@ class Settings(BaseSettings):
     )
 
     max_attempts: int = Field(3, ge=1, le=20, description="Starts of a job before it fails for good.")
-    heartbeat_seconds: float = Field(15.0, gt=0, description="Interval of a running job's heartbeat.")
+    heartbeat_seconds: float = Field(10.0, gt=0, description="Interval of a running job's heartbeat.")
     stale_after_seconds: float = Field(
-        120.0, gt=0, description="A running job whose heartbeat is older is taken as abandoned."
+        45.0, gt=0, description="A running job whose heartbeat is older is taken as abandoned."
     )
-    reconcile_seconds: float = Field(60.0, gt=0, description="Interval of the re-enqueue and cleanup loop.")
+    reconcile_seconds: float = Field(15.0, gt=0, description="Interval of the re-enqueue and cleanup loop (API and worker).")
 
     max_upload_bytes: int = Field(4 * GIB, ge=1, description="Total bytes of one job's input scene.")
     max_file_bytes: int = Field(512 * MIB, ge=1, description="Bytes of one input file.")
