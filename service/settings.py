@@ -90,7 +90,9 @@ class Settings(BaseSettings):
     stale_after_seconds: float = Field(
         45.0, gt=0, description="A running job whose heartbeat is older is taken as abandoned."
     )
-    reconcile_seconds: float = Field(15.0, gt=0, description="Interval of the re-enqueue loop (API, workers) and cleanup (API).")
+    reconcile_seconds: float = Field(
+        15.0, gt=0, description="Interval of the re-enqueue loop (API, workers) and cleanup (API)."
+    )
 
     max_upload_bytes: int = Field(4 * GIB, ge=1, description="Total bytes of one job's input scene.")
     max_file_bytes: int = Field(512 * MIB, ge=1, description="Bytes of one input file.")
