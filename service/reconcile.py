@@ -27,6 +27,9 @@ from service.store.jobstore import utcnow
 
 log = logging.getLogger(__name__)
 
+INPUT_SWEEP_WINDOW_SECONDS = 3600.0
+"""The cleanup frees the input of canceled and failed jobs whose input time ran out within this."""
+
 
 @dataclass
 class ReconcileReport:
@@ -85,8 +88,11 @@ def cleanup(services: Services, now: datetime | None = None) -> CleanupReport:
             report.abandoned_uploads.append(row.id)
         purge_job(services, row.id)
         report.removed.append(row.id)
+    # Only jobs whose input time ran out lately are looked at (one listing each per sweep); one the
+    # sweeps missed (the API was down) keeps its input until the job's own expiry.
     before = (now or utcnow()) - timedelta(seconds=services.settings.input_retention_seconds)
-    for job_id in store.ended_without_result(before):
+    window = timedelta(seconds=max(INPUT_SWEEP_WINDOW_SECONDS, 4 * services.settings.reconcile_seconds))
+    for job_id in store.ended_without_result(before, before - window):
         if services.storage.delete_prefix(input_prefix(job_id)):
             report.freed_inputs.append(job_id)
     for job_id in services.storage.list_job_ids():

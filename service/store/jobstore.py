@@ -841,9 +841,9 @@ class JobStore:
                 .all()
             )
 
-    def ended_without_result(self, before: datetime) -> list[str]:
-        """Ids of canceled or failed jobs that ended before ``before`` and had input files (whose
-        input the cleanup frees ahead of the rest of the job)."""
+    def ended_without_result(self, before: datetime, after: datetime) -> list[str]:
+        """Ids of canceled or failed jobs with input files that ended between ``after`` and
+        ``before`` (whose input the cleanup frees ahead of the rest of the job)."""
         with self.db.read() as session:
             return list(
                 session.execute(
@@ -851,6 +851,7 @@ class JobStore:
                         JobRow.status.in_([JobStatus.canceled.value, JobStatus.failed.value]),
                         JobRow.finished_at.is_not(None),
                         JobRow.finished_at <= before,
+                        JobRow.finished_at > after,
                         JobRow.input_files > 0,
                     )
                 )

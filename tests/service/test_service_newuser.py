@@ -105,3 +105,23 @@ def test_job_logs_and_errors_hold_no_absolute_server_path(
     lines = [line["message"] for line in client.get(f"/jobs/{job_id}/log").json()["lines"]]
     assert "read images/00000001.png with …/x.bin" in lines
     assert not any(str(work) in text for text in [*lines, job["error"]])
+
+
+def test_the_total_time_of_a_job_canceled_while_queued(
+    client: TestClient, services: Services, scene_zip: bytes
+) -> None:
+    """Creation to cancel, not to whenever a worker later gets the job's message."""
+    from datetime import timedelta
+
+    from service.store.jobstore import ClaimOutcome, utcnow
+
+    now = [utcnow()]
+    services.store.clock = lambda: now[0]
+    job_id = upload(client, scene_zip, {"num_depth": 16}).json()["id"]
+    now[0] += timedelta(seconds=5)
+    assert client.post(f"/jobs/{job_id}/cancel").json()["timings"]["total_seconds"] == 5.0
+    now[0] += timedelta(seconds=139)
+    claim = services.store.claim(job_id, "late-worker", max_attempts=3, stale_after_seconds=10)
+    assert claim.outcome == ClaimOutcome.finished
+    job = client.get(f"/jobs/{job_id}").json()
+    assert job["status"] == "canceled" and job["timings"]["total_seconds"] == 5.0
