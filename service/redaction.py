@@ -8,6 +8,8 @@ and any other absolute path by its last component.
 'wrote results/points.ply'
 >>> public_text("cannot open /opt/nr2/weights/nr2.pt (see http://x.org/a/b)")
 'cannot open …/nr2.pt (see http://x.org/a/b)'
+>>> public_text("upload it first (PUT /jobs/{id}/files/{path})")
+'upload it first (PUT /jobs/{id}/files/{path})'
 """
 
 from __future__ import annotations
@@ -15,7 +17,9 @@ from __future__ import annotations
 import re
 
 _JOB_FOLDER = re.compile(r"(?<![\w/.:~-])/(?:[^\s'\"/]+/)*jobs/[0-9a-f]{32}/(scene|out)(?:/|(?=[\s'\":,;)]|$))")
-_ABSOLUTE = re.compile(r"(?<![\w/.:~-])/(?:[^\s'\"/:,;()]+/)+(?=[^\s'\"/:,;()]+)")
+_ROOTS = "home|root|tmp|var|opt|srv|mnt|media|data|work|usr|etc|run|private|Users|nix|scratch"
+_ABSOLUTE = re.compile(rf"(?<![\w/.:~-])/(?:{_ROOTS})/(?:[^\s'\"/:,;()]+/)*(?=[^\s'\"/:,;()]+)")
+"""A file-system path (by its first folder, so API paths such as ``/jobs/{id}/files/...`` stay)."""
 
 
 def public_text(text: str) -> str:

@@ -14,6 +14,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from api_schemas.problems import PROBLEM_BASE, PROBLEM_MEDIA_TYPE, Problem
 from mvs.errors import CameraError, CheckpointError, ConfigError, MVSError, SceneError
 from service.errors import RangeNotSatisfiable, ServiceError, Unauthorized
+from service.redaction import public_text
 
 log = logging.getLogger(__name__)
 
@@ -86,7 +87,7 @@ def install_problem_handlers(app: FastAPI) -> None:
         if exc.status in (400, 408):  # the body was not read to its end: the connection cannot be reused
             headers = {"Connection": "close"}
         extra = {k: v for k, v in exc.extra.items() if k not in ("size", "retry_after")}
-        return problem(exc.status, exc.slug, exc.title, exc.detail, request, headers, **extra)
+        return problem(exc.status, exc.slug, exc.title, public_text(exc.detail), request, headers, **extra)
 
     @app.exception_handler(MVSError)
     async def _engine_error(request: Request, exc: MVSError) -> ProblemResponse:
@@ -94,7 +95,7 @@ def install_problem_handlers(app: FastAPI) -> None:
             if isinstance(exc, kind):
                 if status >= 500:
                     log.error("engine error in a request: %s", exc)
-                return problem(status, slug, title, str(exc), request)
+                return problem(status, slug, title, public_text(str(exc)), request)
         raise exc  # unreachable: MVSError is the last entry
 
     @app.exception_handler(RequestValidationError)
