@@ -166,10 +166,14 @@ def test_not_found_and_refused_requests_through_main(
         return 0
 
     unknown = "0123456789abcdef0123456789abcdef"
-    assert main("status", unknown, "--json") == EXIT_NOT_FOUND
+    assert main("status", unknown) == EXIT_NOT_FOUND
     captured = capsys.readouterr()
     assert captured.out == "" and f"error (not found): GET /jobs/{unknown} -> HTTP 404" in captured.err
     assert f"job {unknown} not found" in captured.err
+    assert main("status", unknown, "--json") == EXIT_NOT_FOUND  # with --json the error is JSON on stdout
+    error = json.loads(capsys.readouterr().out)["error"]
+    assert error["kind"] == "not found" and error["exit_code"] == EXIT_NOT_FOUND
+    assert f"GET /jobs/{unknown} -> HTTP 404" in error["message"] and f"job {unknown} not found" in error["message"]
     job_id = json.loads(invoke(CliRunner(), "submit", str(scene), "--server", live_server.url, *FAST, "--json")
                         .stdout)["job"]["id"]  # fmt: skip
     assert main("cancel", job_id) == 0

@@ -224,7 +224,8 @@ def test_unreachable_server_message(state_dir: Path) -> None:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]  # closed again: nothing listens there
     with make_client(f"http://127.0.0.1:{port}", state_dir) as client:
-        with pytest.raises(ServerUnreachable, match=r"127.0.0.1:\d+ .*after 3 tries.*nr2 serve.*NR2_SERVER"):
+        # A refused connection gives up after RetryPolicy.connect_attempts (2), not after every retry.
+        with pytest.raises(ServerUnreachable, match=r"127.0.0.1:\d+ .*after 2 tries.*nr2 serve.*NR2_SERVER"):
             client.health()
 
 
