@@ -87,7 +87,9 @@ def install_problem_handlers(app: FastAPI) -> None:
         if exc.status in (400, 408):  # the body was not read to its end: the connection cannot be reused
             headers = {"Connection": "close"}
         extra = {k: v for k, v in exc.extra.items() if k not in ("size", "retry_after")}
-        return problem(exc.status, exc.slug, exc.title, public_text(exc.detail), request, headers, **extra)
+        # Service errors name what the client sent (its file names, even absolute ones it tried);
+        # engine errors below may name server files and are redacted.
+        return problem(exc.status, exc.slug, exc.title, exc.detail, request, headers, **extra)
 
     @app.exception_handler(MVSError)
     async def _engine_error(request: Request, exc: MVSError) -> ProblemResponse:
