@@ -14,6 +14,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from api_schemas.problems import PROBLEM_BASE, PROBLEM_MEDIA_TYPE, Problem
 from mvs.errors import CameraError, CheckpointError, ConfigError, MVSError, SceneError
 from service.errors import RangeNotSatisfiable, ServiceError, Unauthorized
+from service.redaction import public_text
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +82,13 @@ def install_problem_handlers(app: FastAPI) -> None:
             headers = {"WWW-Authenticate": 'ApiKey header="X-API-Key"'}
         if isinstance(exc, RangeNotSatisfiable) and "size" in exc.extra:
             headers = {"Content-Range": f"bytes */{exc.extra['size']}"}
-        extra = {k: v for k, v in exc.extra.items() if k != "size"}
+        if "retry_after" in exc.extra:
+            headers = {"Retry-After": str(exc.extra["retry_after"])}
+        if exc.status in (400, 408):  # the body was not read to its end: the connection cannot be reused
+            headers = {"Connection": "close"}
+        extra = {k: v for k, v in exc.extra.items() if k not in ("size", "retry_after")}
+        # Service errors name what the client sent (its file names, even absolute ones it tried);
+        # engine errors below may name server files and are redacted.
         return problem(exc.status, exc.slug, exc.title, exc.detail, request, headers, **extra)
 
     @app.exception_handler(MVSError)
@@ -90,7 +97,7 @@ def install_problem_handlers(app: FastAPI) -> None:
             if isinstance(exc, kind):
                 if status >= 500:
                     log.error("engine error in a request: %s", exc)
-                return problem(status, slug, title, str(exc), request)
+                return problem(status, slug, title, public_text(str(exc)), request)
         raise exc  # unreachable: MVSError is the last entry
 
     @app.exception_handler(RequestValidationError)

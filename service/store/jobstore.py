@@ -31,6 +31,7 @@ from sqlalchemy.orm import Session
 
 from api_schemas.jobs import STAGE_PERCENT, JobStage, JobStatus
 from service.errors import Conflict, IdempotencyMismatch, InvalidUpload, NotFound, PayloadTooLarge
+from service.redaction import public_text
 from service.store.db import Database
 from service.store.tables import ArtifactRow, JobFileRow, JobLogRow, JobRow, JobViewRow
 
@@ -121,6 +122,8 @@ class JobStore:
         self._touch(row, now)
 
     def _log(self, session: Session, row: JobRow, level: str, message: str, now: datetime) -> None:
+        # Clients read the log: no absolute server path in it (service.redaction).
+        message = public_text(message)
         session.add(JobLogRow(job_id=row.id, seq=row.log_count, time=now, level=level, message=message))
         row.log_count += 1
 
@@ -227,8 +230,12 @@ class JobStore:
         max_files: int,
         max_upload_bytes: int,
         upload_ttl_seconds: float,
+        place: Callable[[], None] | None = None,
     ) -> bool:
         """Record an uploaded input file (replacing one at the same path); True when it is new.
+
+        ``place`` (moving the bytes to the job's input) runs while the job's row is locked and only
+        once every check passed, so a refused file never replaces an input a commit validated.
 
         Raises:
             Conflict: the job is not uploading any more.
@@ -262,6 +269,8 @@ class JobStore:
                 )
             else:
                 old.size, old.sha256, old.uploaded_at = entry.size, entry.sha256, now
+            if place is not None:
+                place()
             row.input_files, row.input_bytes = files, total
             row.expires_at = now + timedelta(seconds=upload_ttl_seconds)
             self._touch(row, now)
@@ -293,11 +302,23 @@ class JobStore:
                 .all()
             )
 
-    def commit(self, job_id: str, owner: str, *, views_total: int, input_views: int) -> tuple[JobRow, bool]:
+    def commit(
+        self,
+        job_id: str,
+        owner: str,
+        *,
+        views_total: int,
+        input_views: int,
+        expected_files: Sequence[FileEntry] | None = None,
+    ) -> tuple[JobRow, bool]:
         """``uploading -> queued``; a job already past uploading is returned unchanged (False).
 
+        Args:
+            expected_files: the files the caller validated; the commit is refused when the job's
+                files changed since (a PUT that landed while the scene was being checked).
+
         Raises:
-            Conflict: the job was canceled or failed while uploading.
+            Conflict: the job was canceled or failed while uploading, or its files changed.
         """
         now = self.clock()
         with self.db.write() as session:
@@ -306,6 +327,15 @@ class JobStore:
                 if row.status in (JobStatus.canceled, JobStatus.failed) and row.committed_at is None:
                     raise Conflict(f"job {job_id} is {row.status} and cannot be committed", job_id=job_id)
                 return row, False
+            if expected_files is not None:
+                current = session.execute(
+                    select(JobFileRow.path, JobFileRow.sha256).where(JobFileRow.job_id == job_id)
+                ).all()
+                if sorted((p, h) for p, h in current) != sorted((e.path, e.sha256) for e in expected_files):
+                    raise Conflict(
+                        f"job {job_id}: its files changed while the commit checked them; commit again",
+                        job_id=job_id,
+                    )
             self._move(row, JobStatus.queued, now)
             row.stage = JobStage.queued.value
             row.committed_at = now
@@ -390,11 +420,37 @@ class JobStore:
                 .all()
             )
 
-    def counts_by_status(self) -> dict[str, int]:
+    def count_owned(self, owner: str) -> int:
+        """Jobs of ``owner`` that are not deleted."""
         with self.db.read() as session:
-            rows = session.execute(
-                select(JobRow.status, func.count()).where(JobRow.deleted_at.is_(None)).group_by(JobRow.status)
-            ).all()
+            return int(
+                session.execute(
+                    select(func.count()).where(JobRow.owner == owner, JobRow.deleted_at.is_(None))
+                ).scalar_one()
+            )
+
+    def reassign_owner(self, old: str, new: str) -> int:
+        """Give every job of ``old`` to ``new`` (``nr2 keys adopt``); returns how many moved.
+
+        Raises:
+            Conflict: both owners used the same Idempotency-Key (nothing moved).
+        """
+        from sqlalchemy import update
+
+        try:
+            with self.db.write() as session:
+                moved = session.execute(update(JobRow).where(JobRow.owner == old).values(owner=new))
+                return int(moved.rowcount or 0)
+        except IntegrityError:
+            raise Conflict(f"jobs of {old!r} and {new!r} share an Idempotency-Key; nothing was moved") from None
+
+    def counts_by_status(self, owner: str | None = None) -> dict[str, int]:
+        """Jobs by status: of ``owner`` alone, or of every owner (None)."""
+        query = select(JobRow.status, func.count()).where(JobRow.deleted_at.is_(None))
+        if owner is not None:
+            query = query.where(JobRow.owner == owner)
+        with self.db.read() as session:
+            rows = session.execute(query.group_by(JobRow.status)).all()
         counts = {s.value: 0 for s in JobStatus}
         counts.update({status: int(n) for status, n in rows})
         return counts
@@ -534,7 +590,7 @@ class JobStore:
             self._set_timing(row, **timings)
             self._touch(row, now)
             if message:
-                self._log(session, row, "info", message, now)
+                self._log(session, row, "warning" if message.startswith("warning:") else "info", message, now)
             return row
 
     def set_views_total(self, job_id: str, worker: str, views_total: int) -> None:
@@ -622,7 +678,7 @@ class JobStore:
             row = self._own(session, job_id, worker)
             self._move(row, status, now)
             row.stage = JobStage.done.value
-            row.error = error
+            row.error = public_text(error) if error is not None else None
             if status == JobStatus.succeeded:
                 row.percent = 100.0
             self._set_timing(row, **timings)
@@ -779,6 +835,24 @@ class JobStore:
                         JobRow.expires_at.is_not(None),
                         JobRow.expires_at <= now,
                         JobRow.status != JobStatus.running.value,
+                    )
+                )
+                .scalars()
+                .all()
+            )
+
+    def ended_without_result(self, before: datetime, after: datetime) -> list[str]:
+        """Ids of canceled or failed jobs with input files that ended between ``after`` and
+        ``before`` (whose input the cleanup frees ahead of the rest of the job)."""
+        with self.db.read() as session:
+            return list(
+                session.execute(
+                    select(JobRow.id).where(
+                        JobRow.status.in_([JobStatus.canceled.value, JobStatus.failed.value]),
+                        JobRow.finished_at.is_not(None),
+                        JobRow.finished_at <= before,
+                        JobRow.finished_at > after,
+                        JobRow.input_files > 0,
                     )
                 )
                 .scalars()
