@@ -11,9 +11,10 @@ from fastapi import FastAPI
 import mvs
 from api_schemas.jobs import JobCreate
 from api_schemas.problems import Problem
+from service.api.dashboard import mount_dashboard
 from service.api.middleware import BodyLimitMiddleware, JobContextMiddleware, MetricsMiddleware
 from service.api.problems import INTERNAL_ERROR, install_problem_handlers
-from service.api.routes import events, jobs, results, system
+from service.api.routes import events, inspect, jobs, results, system
 from service.context import Services, build_services
 from service.metrics import ServiceMetrics
 from service.queues import InProcessQueue
@@ -74,8 +75,9 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
     app.add_middleware(BodyLimitMiddleware, settings=lambda: app.state.services.settings)
     app.add_middleware(JobContextMiddleware)
     app.add_middleware(MetricsMiddleware, metrics=lambda: app.state.metrics)
-    for module in (system, jobs, results, events):
+    for module in (system, jobs, results, events, inspect):
         app.include_router(module.router)
+    mount_dashboard(app)  # last: the web dashboard at / (its own paths are / and /assets only)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     return app
 
