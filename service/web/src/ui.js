@@ -1,9 +1,11 @@
 // Small DOM helpers of the dashboard: elements, the problem banner, the confirmation dialog, formats.
 
-/** el("div.a.b", {attrs}, ...children) */
+/** el("div#id.a.b", {attrs}, ...children) */
 export function el(spec, attrs = {}, ...children) {
-  const [tag, ...classes] = spec.split(".");
+  const [head, ...classes] = spec.split(".");
+  const [tag, id] = head.split("#");
   const node = document.createElement(tag || "div");
+  if (id) node.id = id;
   if (classes.length) node.className = classes.join(" ");
   for (const [k, v] of Object.entries(attrs || {})) {
     if (v === undefined || v === null || v === false) continue;

@@ -1,0 +1,288 @@
+"""The web dashboard in a real headless Chromium against a real `nr2 serve`: submit the demo scene
+through the form, follow it to 100 % live, look at its job page (maps, metrics, downloads) and its
+3D viewer (pixels read back from the WebGL canvas), cancel a second job, and see API errors as text.
+
+The tests run in order on one server and one browser (module fixtures); each waits for what a person
+would see, with generous limits (the jobs run on the CPU of a shared machine).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.browser
+
+WAIT = float(__import__("os").environ.get("NR2_BROWSER_WAIT", "300"))
+
+
+def wait_for(predicate, what: str, timeout: float = WAIT, every: float = 0.25):
+    """Poll ``predicate`` until it returns something truthy; fail naming ``what``."""
+    deadline = time.monotonic() + timeout
+    last_error = None
+    while time.monotonic() < deadline:
+        try:
+            value = predicate()
+            if value:
+                return value
+        except Exception as exc:  # an element not there yet, a stale one after a re-render
+            last_error = exc
+        time.sleep(every)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what} (last error: {last_error!r})")
+
+
+def css(driver, selector: str):
+    from selenium.webdriver.common.by import By
+
+    return driver.find_elements(By.CSS_SELECTOR, selector)
+
+
+def api_json(server: str, path: str) -> dict:
+    with urllib.request.urlopen(server + path, timeout=10) as response:
+        return json.load(response)
+
+
+def confirm(driver) -> None:
+    wait_for(lambda: driver.execute_script("return document.getElementById('confirm').open"), "the confirmation")
+    css(driver, "#confirm-yes")[0].click()
+
+
+def submit_through_form(driver, server: str, archive: Path, params: dict[str, int]) -> str:
+    """Open New job, pick the archive, fill the parameters, submit; returns the job id of the job page."""
+    driver.get(server + "/#/new")
+    wait_for(lambda: css(driver, "#param-num_depth"), "the parameters form from GET /options")
+    for name, value in params.items():
+        field = css(driver, f"#param-{name}")[0]
+        field.clear()
+        field.send_keys(str(value))
+    css(driver, "#pick-archive")[0].send_keys(str(archive))
+    wait_for(lambda: "files" in css(driver, "#scene-summary")[0].text, "the scene summary")
+    css(driver, "#submit")[0].click()
+    url = wait_for(lambda: "#/jobs/" in driver.current_url and driver.current_url, "the job page after the upload")
+    return url.split("#/jobs/")[1]
+
+
+def canvas_pixels(driver) -> tuple[int, int]:
+    """(pixels that differ from the viewer's background, all pixels), read back from the WebGL canvas."""
+    return tuple(
+        driver.execute_script(
+            """
+            const c = document.getElementById('cloud-canvas');
+            const copy = document.createElement('canvas');
+            copy.width = c.width; copy.height = c.height;
+            const g = copy.getContext('2d');
+            g.drawImage(c, 0, 0);
+            const d = g.getImageData(0, 0, copy.width, copy.height).data;
+            let drawn = 0;
+            for (let i = 0; i < d.length; i += 4) {
+              if (Math.abs(d[i] - 0x11) + Math.abs(d[i + 1] - 0x15) + Math.abs(d[i + 2] - 0x1c) > 40) drawn++;
+            }
+            return [drawn, copy.width * copy.height];
+            """
+        )
+    )
+
+
+def green_pixels(driver) -> int:
+    return driver.execute_script(
+        """
+        const c = document.getElementById('cloud-canvas');
+        const copy = document.createElement('canvas');
+        copy.width = c.width; copy.height = c.height;
+        const g = copy.getContext('2d');
+        g.drawImage(c, 0, 0);
+        const d = g.getImageData(0, 0, copy.width, copy.height).data;
+        let n = 0;
+        for (let i = 0; i < d.length; i += 4) if (d[i + 1] > 150 && d[i] < 120 && d[i + 2] < 160) n++;
+        return n;
+        """
+    )
+
+
+@pytest.fixture(scope="module")
+def first_job(browser, server, scene_zip) -> dict:
+    """The demo scene submitted through the form; the percents the job page showed while it ran."""
+    job_id = submit_through_form(browser, server, scene_zip, {"num_depth": 32})
+    wait_for(lambda: css(browser, "section.job"), "the job page")
+    browser.execute_script(
+        """
+        window.__percents = [];
+        const s = document.querySelector('section.job');
+        window.__percents.push(s.dataset.percent);
+        new MutationObserver(() => window.__percents.push(s.dataset.percent))
+          .observe(s, {attributes: true, attributeFilter: ['data-percent']});
+        """
+    )
+    wait_for(
+        lambda: css(browser, "section.job")[0].get_attribute("data-status") in ("succeeded", "failed", "canceled"),
+        "the job to end",
+    )
+    percents = [float(p) for p in browser.execute_script("return window.__percents") if p is not None]
+    return {"id": job_id, "percents": percents, "status": css(browser, "section.job")[0].get_attribute("data-status")}
+
+
+def test_dashboard_lists_jobs_at_root(browser, server) -> None:
+    browser.get(server + "/")
+    wait_for(lambda: css(browser, "table.jobs"), "the job list")
+    assert "nr2" in browser.title
+    # The API is where it was: the dashboard did not take its routes.
+    assert api_json(server, "/healthz")["status"] == "ok"
+    assert "paths" in api_json(server, "/openapi.json")
+
+
+def test_form_is_generated_from_options(browser, server) -> None:
+    browser.get(server + "/#/new")
+    wait_for(lambda: css(browser, "#param-num_depth"), "the parameters form")
+    options = api_json(server, "/options")
+    for name, value in options["defaults"].items():
+        field = css(browser, f"#param-{name}")
+        assert field, f"no form field for parameter {name}"
+        if isinstance(value, int):
+            assert field[0].get_attribute("value") == str(value)
+            prop = options["params_schema"]["properties"][name]
+            assert field[0].get_attribute("min") == str(prop["minimum"])
+            assert field[0].get_attribute("max") == str(prop["maximum"])
+    assert options["params_schema"]["properties"]["num_depth"]["description"] in browser.page_source
+
+
+def test_local_checks_refuse_a_bad_scene_before_upload(browser, server, scene, tmp_path) -> None:
+    import zipfile
+
+    broken = tmp_path / "broken.zip"
+    with zipfile.ZipFile(broken, "w") as zf:
+        for path in sorted(scene.rglob("*")):
+            if path.is_file() and path.name != "pair.txt":
+                zf.write(path, path.relative_to(scene).as_posix())
+    before = api_json(server, "/jobs")["total"]
+    browser.get(server + "/#/new")
+    wait_for(lambda: css(browser, "#pick-archive"), "the form")
+    css(browser, "#pick-archive")[0].send_keys(str(broken))
+    wait_for(lambda: "files" in css(browser, "#scene-summary")[0].text, "the scene summary")
+    css(browser, "#submit")[0].click()
+    text = wait_for(lambda: css(browser, "#scene-checks.bad")[0].text, "the local check's message")
+    assert "pair.txt" in text and "missing" in text
+    assert api_json(server, "/jobs")["total"] == before, "a scene refused here must not reach the server"
+
+
+def test_demo_job_reaches_100_percent_live(first_job, server) -> None:
+    assert first_job["status"] == "succeeded", api_json(server, f"/jobs/{first_job['id']}")
+    percents = first_job["percents"]
+    assert percents[-1] == 100.0
+    assert any(0.0 < p < 100.0 for p in percents), f"no progress shown between 0 and 100 %: {percents}"
+    assert percents == sorted(percents), f"the percent shown went down: {percents}"
+
+
+def test_job_page_shows_maps_metrics_log_and_downloads(browser, server, first_job, screenshot_dir) -> None:
+    from conftest import VIEWS
+
+    wait_for(lambda: len(css(browser, ".view-card[data-loaded='true']")) == VIEWS, f"{VIEWS} loaded view cards")
+    for kind in ("depth", "confidence", "error"):
+        maps = css(browser, f"canvas.map[data-kind='{kind}']")
+        assert len(maps) == VIEWS, f"{len(maps)} {kind} maps"
+        assert all(int(m.get_attribute("data-valid")) > 100 for m in maps), f"{kind} maps without values"
+    images = css(browser, "img.input")
+    assert len(images) == VIEWS and all(browser.execute_script("return arguments[0].naturalWidth", i) == 160 for i in images)
+    assert "depth (m)" in browser.page_source
+    wait_for(lambda: css(browser, "table.metrics-views tbody tr"), "the metrics table")
+    assert len(css(browser, "table.metrics-views tbody tr")) == VIEWS
+    assert css(browser, "table.kv.points"), "the scene has a ground-truth cloud: point metrics expected"
+    names = {a.get_attribute("data-artifact") for a in css(browser, "#downloads a")}
+    stored = {a["name"] for a in api_json(server, f"/jobs/{first_job['id']}/artifacts")["items"]}
+    assert names == stored and "points.ply" in names
+    log = css(browser, "#log")[0].text
+    assert log.strip(), "the job's log is empty on its page"
+    browser.execute_script("window.scrollTo(0, 0)")
+    browser.save_screenshot(str(screenshot_dir / "dashboard_job.png"))
+
+
+def test_viewer_draws_the_cloud(browser, first_job, screenshot_dir) -> None:
+    wait_for(lambda: css(browser, "#cloud-canvas[data-ready='true']"), "the 3D viewer", timeout=120)
+    canvas = css(browser, "#cloud-canvas")[0]
+    assert int(canvas.get_attribute("data-points")) > 1000
+    assert int(canvas.get_attribute("data-cameras")) == 3
+    browser.execute_script("document.getElementById('frusta-toggle').click()")  # points only
+    drawn, total = canvas_pixels(browser)
+    assert drawn > 500, f"the viewer drew {drawn} of {total} pixels"
+    # A bigger point size covers more pixels: the slider reaches the renderer.
+    browser.execute_script(
+        "const s = document.getElementById('point-size'); s.value = 6; s.dispatchEvent(new Event('input'));"
+    )
+    bigger, _ = canvas_pixels(browser)
+    assert bigger > drawn * 1.5, (drawn, bigger)
+    # The ground-truth cloud (green) appears with its toggle.
+    before = green_pixels(browser)
+    browser.execute_script("document.getElementById('gt-toggle').click()")
+    wait_for(lambda: "ground truth" in css(browser, "#viewer-status")[0].text, "the ground-truth cloud")
+    assert green_pixels(browser) > before + 500
+    browser.execute_script("document.getElementById('frusta-toggle').click()")
+    browser.execute_script(
+        "const s = document.getElementById('point-size'); s.value = 2; s.dispatchEvent(new Event('input'));"
+        "document.getElementById('gt-toggle').click();"
+    )
+    box = css(browser, "#viewer")[0]
+    browser.execute_script("arguments[0].scrollIntoView()", box)
+    box.screenshot(str(screenshot_dir / "dashboard_viewer.png"))
+
+
+def test_cancel_a_second_job(browser, server, scene_zip, first_job, screenshot_dir) -> None:
+    job_id = submit_through_form(browser, server, scene_zip, {"num_depth": 32})
+    wait_for(lambda: css(browser, ".job-actions [data-action='cancel']:not([disabled])"), "the cancel button")
+    css(browser, ".job-actions [data-action='cancel']")[0].click()
+    confirm(browser)
+    wait_for(lambda: css(browser, "section.job")[0].get_attribute("data-status") == "canceled", "the job canceled")
+    assert api_json(server, f"/jobs/{job_id}")["status"] == "canceled"
+    browser.get(server + "/#/")
+    wait_for(lambda: len(css(browser, "table.jobs tr[data-job]")) >= 2, "both jobs in the list")
+    row = css(browser, f"tr[data-job='{job_id}']")[0]
+    assert row.get_attribute("data-status") == "canceled"
+    done = css(browser, f"tr[data-job='{first_job['id']}']")[0]
+    assert done.get_attribute("data-status") == "succeeded" and "100.0 %" in done.text
+    browser.save_screenshot(str(screenshot_dir / "dashboard_list.png"))
+    # The status filter asks the server for one status.
+    from selenium.webdriver.support.ui import Select
+
+    Select(css(browser, "#status-filter")[0]).select_by_value("canceled")
+    wait_for(lambda: not css(browser, f"tr[data-job='{first_job['id']}']"), "the filter to hide the succeeded job")
+    assert css(browser, f"tr[data-job='{job_id}']")
+
+
+def test_delete_asks_first(browser, server, first_job) -> None:
+    browser.get(server + "/#/?status=canceled")
+    row = wait_for(lambda: css(browser, "table.jobs tr[data-job]"), "the canceled job")[0]
+    job_id = row.get_attribute("data-job")
+    row.find_element("css selector", "[data-action='delete']").click()
+    wait_for(lambda: browser.execute_script("return document.getElementById('confirm').open"), "the confirmation")
+    css(browser, "#confirm-no")[0].click()
+    assert api_json(server, f"/jobs/{job_id}")["id"] == job_id, "Keep must not delete"
+    css(browser, f"tr[data-job='{job_id}'] [data-action='delete']")[0].click()
+    confirm(browser)
+    wait_for(lambda: not css(browser, f"tr[data-job='{job_id}']"), "the deleted job to leave the list")
+    with pytest.raises(urllib.error.HTTPError) as info:
+        api_json(server, f"/jobs/{job_id}")
+    assert info.value.code == 404
+
+
+def test_api_errors_are_shown_as_text(browser, server) -> None:
+    browser.get(server + "/#/")
+    wait_for(lambda: css(browser, "table.jobs"), "the list")
+    key = css(browser, "#api-key")[0]
+    key.send_keys("nr2_not_a_real_key")
+    css(browser, "#api-key-save")[0].click()
+    text = wait_for(lambda: css(browser, "#problems .problem-text")[0].text, "the API's problem shown")
+    assert "HTTP 401" in text and "GET /jobs" in text
+    # The server's own detail, not a generic message.
+    with pytest.raises(urllib.error.HTTPError) as info:
+        urllib.request.urlopen(
+            urllib.request.Request(server + "/jobs", headers={"X-API-Key": "nr2_not_a_real_key"}), timeout=10
+        )
+    assert json.load(info.value)["detail"] in text
+    assert browser.execute_script("return sessionStorage.getItem('nr2.apiKey')") == "nr2_not_a_real_key"
+    key.clear()
+    css(browser, "#api-key-save")[0].click()
+    browser.get(server + "/#/jobs/nojob")
+    text = wait_for(lambda: css(browser, "#problems .problem-text")[0].text, "the 404 problem")
+    assert "HTTP 404" in text
