@@ -185,7 +185,8 @@ def test_job_page_shows_maps_metrics_log_and_downloads(browser, server, first_jo
         assert len(maps) == VIEWS, f"{len(maps)} {kind} maps"
         assert all(int(m.get_attribute("data-valid")) > 100 for m in maps), f"{kind} maps without values"
     images = css(browser, "img.input")
-    assert len(images) == VIEWS and all(browser.execute_script("return arguments[0].naturalWidth", i) == 160 for i in images)
+    widths = [browser.execute_script("return arguments[0].naturalWidth", i) for i in images]
+    assert widths == [160] * VIEWS, widths
     assert "depth (m)" in browser.page_source
     wait_for(lambda: css(browser, "table.metrics-views tbody tr"), "the metrics table")
     assert len(css(browser, "table.metrics-views tbody tr")) == VIEWS
