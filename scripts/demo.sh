@@ -3,9 +3,10 @@
 #   1. generate a synthetic scene with exact ground truth         (nr2 synth)
 #   2. start the service: SQLite, a local object folder, jobs run in the API process, localhost only
 #   3. submit the scene with the client, wait, download the results (nr2 submit --wait --out)
-#   4. stop the service, print the metrics summary and the path of the point cloud
+#   4. stop the service, print the metrics summary, the path of the point cloud and the job's
+#      dashboard URL (with --keep the service keeps running for a person to open that URL)
 #
-# Usage: bash scripts/demo.sh [FOLDER]           (default out/demo; run scripts/setup.sh first)
+# Usage: bash scripts/demo.sh [--keep] [FOLDER]  (default out/demo; run scripts/setup.sh first)
 # Knobs: DEMO_VIEWS (5), DEMO_SIZE (160x128), DEMO_NUM_DEPTH (64), DEMO_SEED (1), DEMO_KIND (object).
 # FOLDER keeps scene/, service/ (database, objects, serve.log) and results/; a rerun replaces them.
 set -euo pipefail
@@ -18,7 +19,16 @@ if [ ! -x "$NR2" ]; then
     exit 2
 fi
 
-OUT=${1:-out/demo}
+KEEP=0
+FOLDER=
+for arg in "$@"; do
+    case "$arg" in
+        --keep) KEEP=1 ;;
+        -*) echo "demo: unknown option $arg (usage: bash scripts/demo.sh [--keep] [FOLDER])" >&2; exit 2 ;;
+        *) FOLDER=$arg ;;
+    esac
+done
+OUT=${FOLDER:-out/demo}
 VIEWS=${DEMO_VIEWS:-5}
 SIZE=${DEMO_SIZE:-160x128}
 NUM_DEPTH=${DEMO_NUM_DEPTH:-64}
@@ -77,11 +87,23 @@ fi
 env -u NR2_API_KEY "$NR2" submit "$OUT/scene" --server "$SERVER" --param num_depth="$NUM_DEPTH" \
     --wait --out "$OUT/results" --what pointcloud,metrics,previews,depth >"$OUT/summary.txt"
 
-stop_server
-trap - EXIT
+JOB=$(sed -n 's/^job \([0-9a-f]\{8,\}\) .*/\1/p' "$OUT/summary.txt" | head -n 1)
+DASHBOARD="$SERVER/#/jobs/$JOB"
+if [ "$KEEP" = 0 ]; then
+    stop_server
+    trap - EXIT
+fi
 echo
 grep -v '^point cloud: ' "$OUT/summary.txt"
 echo "scene (with ground truth): $OUT/scene"
 echo "depth maps and their previews: $OUT/results/depths, $OUT/results/previews"
 echo "demo finished in $(( $(date +%s) - start )) s: $VIEWS views of $SIZE, $NUM_DEPTH depth planes"
 grep '^point cloud: ' "$OUT/summary.txt"
+if [ "$KEEP" = 1 ]; then
+    echo "dashboard: $DASHBOARD"
+    echo "demo: the service keeps running (pid $SERVER_PID, log $OUT/service/serve.log); Ctrl-C stops it" >&2
+    trap 'exit 130' INT TERM
+    wait "$SERVER_PID" || true
+else
+    echo "dashboard (the service has stopped; rerun with --keep to open it): $DASHBOARD"
+fi

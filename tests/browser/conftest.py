@@ -20,13 +20,13 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from browser_settings import VIEWS
 
 from service.api.dashboard import DASHBOARD_DIR, dashboard_built
 
 REPO = Path(__file__).resolve().parents[2]
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
-VIEWS = 3
 
 
 def _missing(what: str) -> None:
@@ -47,7 +47,7 @@ def screenshot_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A synthetic scene of 3 views, 160x128, with ground-truth depth maps and cloud."""
+    """A synthetic scene of VIEWS views, 160x128, with ground-truth depth maps and cloud."""
     root = tmp_path_factory.mktemp("scene") / "demo_scene"
     nr2 = Path(sys.executable).with_name("nr2")
     subprocess.run(

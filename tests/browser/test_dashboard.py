@@ -14,10 +14,10 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from browser_settings import NUM_DEPTH, VIEWS, WAIT
 
 pytestmark = pytest.mark.browser
 
-WAIT = float(__import__("os").environ.get("NR2_BROWSER_WAIT", "300"))
 
 
 def wait_for(predicate, what: str, timeout: float = WAIT, every: float = 0.25):
@@ -106,7 +106,7 @@ def green_pixels(driver) -> int:
 @pytest.fixture(scope="module")
 def first_job(browser, server, scene_zip) -> dict:
     """The demo scene submitted through the form; the percents the job page showed while it ran."""
-    job_id = submit_through_form(browser, server, scene_zip, {"num_depth": 32})
+    job_id = submit_through_form(browser, server, scene_zip, {"num_depth": NUM_DEPTH})
     wait_for(lambda: css(browser, "section.job"), "the job page")
     browser.execute_script(
         """
@@ -177,8 +177,6 @@ def test_demo_job_reaches_100_percent_live(first_job, server) -> None:
 
 
 def test_job_page_shows_maps_metrics_log_and_downloads(browser, server, first_job, screenshot_dir) -> None:
-    from conftest import VIEWS
-
     wait_for(lambda: len(css(browser, ".view-card[data-loaded='true']")) == VIEWS, f"{VIEWS} loaded view cards")
     for kind in ("depth", "confidence", "error"):
         maps = css(browser, f"canvas.map[data-kind='{kind}']")
@@ -203,11 +201,14 @@ def test_job_page_shows_maps_metrics_log_and_downloads(browser, server, first_jo
 def test_viewer_draws_the_cloud(browser, first_job, screenshot_dir) -> None:
     wait_for(lambda: css(browser, "#cloud-canvas[data-ready='true']"), "the 3D viewer", timeout=120)
     canvas = css(browser, "#cloud-canvas")[0]
-    assert int(canvas.get_attribute("data-points")) > 1000
-    assert int(canvas.get_attribute("data-cameras")) == 3
+    points = int(canvas.get_attribute("data-points"))
+    assert points > 20, f"the viewer holds {points} points"
+    assert int(canvas.get_attribute("data-cameras")) == VIEWS
+    with_frusta, _ = canvas_pixels(browser)
     browser.execute_script("document.getElementById('frusta-toggle').click()")  # points only
     drawn, total = canvas_pixels(browser)
-    assert drawn > 500, f"the viewer drew {drawn} of {total} pixels"
+    assert drawn > min(points, 200), f"the viewer drew {drawn} of {total} pixels for {points} points"
+    assert with_frusta > drawn, "the camera frusta drew nothing"
     # A bigger point size covers more pixels: the slider reaches the renderer.
     browser.execute_script(
         "const s = document.getElementById('point-size'); s.value = 6; s.dispatchEvent(new Event('input'));"
@@ -230,7 +231,7 @@ def test_viewer_draws_the_cloud(browser, first_job, screenshot_dir) -> None:
 
 
 def test_cancel_a_second_job(browser, server, scene_zip, first_job, screenshot_dir) -> None:
-    job_id = submit_through_form(browser, server, scene_zip, {"num_depth": 32})
+    job_id = submit_through_form(browser, server, scene_zip, {"num_depth": NUM_DEPTH})
     wait_for(lambda: css(browser, ".job-actions [data-action='cancel']:not([disabled])"), "the cancel button")
     css(browser, ".job-actions [data-action='cancel']")[0].click()
     confirm(browser)

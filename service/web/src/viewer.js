@@ -146,10 +146,11 @@ export class CloudViewer {
       const worldFromCam = new THREE.Matrix4().set(...this.cameras[0].cam_T_world.flat()).invert();
       const centre = new THREE.Vector3().applyMatrix4(worldFromCam);
       const down = new THREE.Vector3(0, 1, 0).transformDirection(worldFromCam);
-      const away = centre.clone().sub(target);
-      const distance = Math.max(away.length() * 1.3, sphere.radius * 2.2);
-      eye = target.clone().add(away.normalize().multiplyScalar(distance));
       up = down.negate();
+      // Behind and above the first camera, so that its frustum and the others are in view.
+      const away = centre.clone().sub(target).normalize();
+      const distance = Math.max(centre.distanceTo(target) * 1.6, sphere.radius * 2.5);
+      eye = target.clone().add(away.multiplyScalar(distance)).add(up.clone().multiplyScalar(distance * 0.35));
     }
     this.camera.position.copy(eye);
     this.camera.up.copy(up);
