@@ -194,6 +194,7 @@ def test_job_page_shows_maps_metrics_log_and_downloads(browser, server, first_jo
     assert names == stored and "points.ply" in names
     log = css(browser, "#log")[0].text
     assert log.strip(), "the job's log is empty on its page"
+    assert not css(browser, "#problems .problem"), css(browser, "#problems")[0].text
     browser.execute_script("window.scrollTo(0, 0)")
     browser.save_screenshot(str(screenshot_dir / "dashboard_job.png"))
 
@@ -222,7 +223,7 @@ def test_viewer_draws_the_cloud(browser, first_job, screenshot_dir) -> None:
     assert green_pixels(browser) > before + 500
     browser.execute_script("document.getElementById('frusta-toggle').click()")
     browser.execute_script(
-        "const s = document.getElementById('point-size'); s.value = 2; s.dispatchEvent(new Event('input'));"
+        "const s = document.getElementById('point-size'); s.value = 3; s.dispatchEvent(new Event('input'));"
         "document.getElementById('gt-toggle').click();"
     )
     box = css(browser, "#viewer")[0]
@@ -243,6 +244,7 @@ def test_cancel_a_second_job(browser, server, scene_zip, first_job, screenshot_d
     assert row.get_attribute("data-status") == "canceled"
     done = css(browser, f"tr[data-job='{first_job['id']}']")[0]
     assert done.get_attribute("data-status") == "succeeded" and "100.0 %" in done.text
+    assert not css(browser, "#problems .problem"), css(browser, "#problems")[0].text
     browser.save_screenshot(str(screenshot_dir / "dashboard_list.png"))
     # The status filter asks the server for one status.
     from selenium.webdriver.support.ui import Select

@@ -44,12 +44,11 @@ export function renderJob(root, jobId, navigate) {
   const bar = progressBar(0);
   const facts = el("dl.facts");
   const log = el("pre#log.log");
-  const views = el("div#views.views");
+  const views = el("div#views.view-list");
   const metrics = el("div#metrics.metrics", {}, el("p.muted", { text: "The metrics appear when the job has succeeded." }));
   const downloads = el("ul#downloads.downloads");
   const viewerBox = el("div#viewer.viewer-box", {}, el("p.muted", { text: "The point cloud appears when the job has succeeded." }));
-  root.replaceChildren(
-    el(
+  const section = el(
       "section.job",
       { "data-job": jobId },
       head,
@@ -65,8 +64,8 @@ export function renderJob(root, jobId, navigate) {
       metrics,
       el("h2", { text: "Downloads" }),
       downloads,
-    ),
   );
+  root.replaceChildren(section);
   const shownViews = new Set();
   let inputs = null; // path -> file
   let job = null;
@@ -81,8 +80,8 @@ export function renderJob(root, jobId, navigate) {
       el("div.job-actions", {}, jobActions(j, (gone) => (gone ? navigate("#/") : reload()))),
     );
     bar.set(j.percent);
-    root.querySelector("section.job").dataset.status = j.status;
-    root.querySelector("section.job").dataset.percent = String(j.percent);
+    section.dataset.status = j.status;
+    section.dataset.percent = String(j.percent);
     const items = {
       stage: j.stage,
       views: `${j.views_done} / ${j.views_total}`,
@@ -193,6 +192,7 @@ export function renderJob(root, jobId, navigate) {
   const controller = followEvents(
     jobId,
     async (event) => {
+      if (stopped) return;
       if (event.event === "log") {
         const l = event.data;
         log.append(el(`span.log-line.lv-${l.level}`, { text: `${l.time.slice(11, 19)} ${l.level.padEnd(7)} ${l.message}\n` }));
@@ -218,6 +218,7 @@ export function renderJob(root, jobId, navigate) {
     },
   );
   const reload = async () => {
+    if (stopped) return;
     try {
       showJob(await getJson(`/jobs/${jobId}`));
       if (TERMINAL.includes(job.status)) finish();

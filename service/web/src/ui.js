@@ -23,6 +23,8 @@ export function el(spec, attrs = {}, ...children) {
 /** Show an error (an ApiError carries the server's problem details) as text in the page banner. */
 export function showProblem(error) {
   const box = document.getElementById("problems");
+  const same = [...box.querySelectorAll(".problem-text")].find((n) => n.textContent === error.message);
+  if (same) return same.parentElement; // a poll failing again says nothing new
   const item = el(
     "div.problem",
     { "data-status": error.status ?? "" },

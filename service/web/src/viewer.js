@@ -51,7 +51,7 @@ export class CloudViewer {
     this.hasGt = hasGt;
     this.budget = 300000;
     this.status = el("span#viewer-status.muted", { text: "loading the point cloud…" });
-    const size = el("input#point-size", { type: "range", min: 1, max: 8, step: 0.5, value: 2 });
+    const size = el("input#point-size", { type: "range", min: 1, max: 8, step: 0.5, value: 3 });
     const budget = el("select#point-budget", {}, BUDGETS.map((b) => el("option", { value: b, text: `${b / 1000}k points` })));
     budget.value = String(this.budget);
     const gt = el("input#gt-toggle", { type: "checkbox", disabled: !hasGt });
@@ -76,8 +76,8 @@ export class CloudViewer {
     this.camera = new THREE.PerspectiveCamera(50, 16 / 9, 0.001, 1000);
     this.controls = new OrbitControls(this.camera, this.canvas);
     this.controls.addEventListener("change", () => this.render());
-    this.material = new THREE.PointsMaterial({ size: 2, vertexColors: true, sizeAttenuation: false });
-    this.gtMaterial = new THREE.PointsMaterial({ size: 2, color: 0x4cd07d, sizeAttenuation: false });
+    this.material = new THREE.PointsMaterial({ size: 3, vertexColors: true, sizeAttenuation: false });
+    this.gtMaterial = new THREE.PointsMaterial({ size: 3, color: 0x4cd07d, sizeAttenuation: false });
     size.addEventListener("input", () => {
       this.material.size = this.gtMaterial.size = Number(size.value);
       this.render();
@@ -129,7 +129,10 @@ export class CloudViewer {
     await this.loadFused();
     const sphere = this.points.geometry.boundingSphere;
     this.cameras = (await getJson(`/jobs/${this.jobId}/cameras`)).items;
-    this.frusta = frustumLines(this.cameras, Math.max(sphere.radius * 0.15, 1e-3));
+    const centres = this.cameras.map((c) => new THREE.Vector3().applyMatrix4(new THREE.Matrix4().set(...c.cam_T_world.flat()).invert()));
+    const reach = centres.length ? centres.reduce((s, c) => s + c.distanceTo(sphere.center), 0) / centres.length : sphere.radius;
+    this.reach = Math.max(sphere.radius, ...centres.map((c) => c.distanceTo(sphere.center)));
+    this.frusta = frustumLines(this.cameras, Math.max(reach * 0.12, 1e-3));
     this.scene.add(this.frusta);
     this.canvas.dataset.cameras = String(this.cameras.length);
     this.frame();
@@ -149,13 +152,13 @@ export class CloudViewer {
       up = down.negate();
       // Behind and above the first camera, so that its frustum and the others are in view.
       const away = centre.clone().sub(target).normalize();
-      const distance = Math.max(centre.distanceTo(target) * 1.6, sphere.radius * 2.5);
+      const distance = Math.max((this.reach || sphere.radius) * 2.0, sphere.radius * 2.5);
       eye = target.clone().add(away.multiplyScalar(distance)).add(up.clone().multiplyScalar(distance * 0.35));
     }
     this.camera.position.copy(eye);
     this.camera.up.copy(up);
     this.camera.near = sphere.radius / 100;
-    this.camera.far = sphere.radius * 100 + eye.distanceTo(target);
+    this.camera.far = (this.reach || sphere.radius) * 100 + eye.distanceTo(target);
     this.camera.updateProjectionMatrix();
     this.controls.target.copy(target);
     this.controls.update();
