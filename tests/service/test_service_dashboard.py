@@ -5,6 +5,7 @@ worker pipeline with the fake queue."""
 from __future__ import annotations
 
 import io
+import re
 from pathlib import Path
 
 import numpy as np
@@ -167,3 +168,33 @@ def test_decimate_names_a_bad_cloud() -> None:
         decimate_cloud(b"not a ply", 10, "the fused cloud of job x")
 
 
+
+
+def _js_regexes(source: str, name: str) -> list[tuple[str, str, str]]:
+    """(pattern, flags, rest of the entry) of each ``[/.../flags, ...]`` entry of ``const NAME = [...]``."""
+    block = source.split(f"{name} = [", 1)[1].split("\n];", 1)[0]
+    return [
+        (m.group(1).replace("\\/", "/"), m.group(2), m.group(3).strip())
+        for m in re.finditer(r"\[/(.+?)/([a-z]*), (.+)\],?$", block, re.MULTILINE)
+    ]
+
+
+def test_browser_checks_use_the_servers_rules() -> None:
+    """The dashboard's checks before an upload (service/web/src/scene.js) name the files the server's
+    upload checks accept, skip the same archive junk and test the same leading bytes."""
+    from service.uploads import ARCHIVE_JUNK, MAGIC, SCENE_PATTERNS
+
+    source = (Path(__file__).resolve().parents[2] / "service" / "web" / "src" / "scene.js").read_text()
+    names = _js_regexes(source, "SCENE_NAMES")
+    assert [(p, "i" in f, label.strip('"')) for p, f, label in names] == [
+        (pattern.pattern, bool(pattern.flags & re.IGNORECASE), label) for pattern, label in SCENE_PATTERNS
+    ]
+    junk = source.split("const JUNK = /", 1)[1].split("/;", 1)[0].replace("\\/", "/")
+    assert junk == ARCHIVE_JUNK.pattern
+    magic = _js_regexes(source, "MAGIC")
+    assert len(magic) == len(MAGIC)
+    for (pattern, flags, rest), (server_pattern, magics, what) in zip(magic, MAGIC, strict=True):
+        assert pattern == server_pattern.pattern and ("i" in flags) == bool(server_pattern.flags & re.IGNORECASE)
+        groups = rest.split("]], ")[0].strip("[]").split("], [")
+        arrays = [bytes(int(b, 16) for b in group.split(", ")) for group in groups]
+        assert tuple(arrays) == magics and rest.endswith(f'"{what}"')
