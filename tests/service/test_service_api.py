@@ -330,11 +330,11 @@ def test_openapi_documents_every_route_and_answer(client: TestClient) -> None:
     assert {"Idempotency-Key"} <= {p["name"] for p in create["parameters"]}
     assert {"200", "201", "202"} <= set(create["responses"])
 
-    from service.api.routes import events, jobs, results, system
+    from service.api.routes import events, inspect, jobs, results, system
 
     served = {
         (method, route.path.replace(":path}", "}"))
-        for module in (system, jobs, results, events)
+        for module in (system, jobs, results, events, inspect)
         for route in module.router.routes
         for method in route.methods
     }
