@@ -51,9 +51,10 @@ def confirm(driver) -> None:
     css(driver, "#confirm-yes")[0].click()
 
 
-def submit_through_form(driver, server: str, archive: Path, params: dict[str, int]) -> str:
+def submit_through_form(driver, server: str, archive: Path, params: dict[str, int], open_page: bool = True) -> str:
     """Open New job, pick the archive, fill the parameters, submit; returns the job id of the job page."""
-    driver.get(server + "/#/new")
+    if open_page:
+        driver.get(server + "/#/new")
     wait_for(lambda: css(driver, "#param-num_depth"), "the parameters form from GET /options")
     for name, value in params.items():
         field = css(driver, f"#param-{name}")[0]
@@ -231,8 +232,66 @@ def test_viewer_draws_the_cloud(browser, first_job, screenshot_dir) -> None:
     box.screenshot(str(screenshot_dir / "dashboard_viewer.png"))
 
 
-def test_cancel_a_second_job(browser, server, scene_zip, first_job, screenshot_dir) -> None:
-    job_id = submit_through_form(browser, server, scene_zip, {"num_depth": NUM_DEPTH})
+def _start_upload_elsewhere(server: str, scene: Path, params: dict, sent: int) -> tuple[str, str, int, str]:
+    """Create a job and upload its first ``sent`` files, as an interrupted dashboard upload leaves it;
+    returns (job id, the browser's local-storage key of that upload, files in the scene, its state)."""
+    import hashlib
+    import uuid
+
+    from service.uploads import SCENE_PATTERNS
+
+    files = sorted(
+        rel
+        for rel in (p.relative_to(scene).as_posix() for p in scene.rglob("*") if p.is_file())
+        if any(pattern.match(rel) for pattern, _ in SCENE_PATTERNS)
+    )
+    listed = []
+    for path in files:
+        data = (scene / path).read_bytes()
+        listed.append([path, len(data), hashlib.sha256(data).hexdigest()])
+    # The key the dashboard derives for this scene and these parameters (upload.js fingerprint()).
+    text = json.dumps({"params": params, "files": listed}, separators=(",", ":"))
+    state_key = "nr2.upload." + hashlib.sha256(text.encode()).hexdigest()
+    idempotency_key = f"nr2-dashboard-{uuid.uuid4().hex}"
+    request = urllib.request.Request(
+        server + "/jobs",
+        data=json.dumps({"params": params}).encode(),
+        headers={"Content-Type": "application/json", "Idempotency-Key": idempotency_key},
+        method="POST",
+    )
+    with urllib.request.urlopen(request, timeout=10) as response:
+        job_id = json.load(response)["id"]
+    for path, _, digest in listed[:sent]:
+        put = urllib.request.Request(
+            f"{server}/jobs/{job_id}/files/{path}",
+            data=(scene / path).read_bytes(),
+            headers={"Content-Type": "application/octet-stream", "X-Content-SHA256": digest},
+            method="PUT",
+        )
+        urllib.request.urlopen(put, timeout=10).close()
+    state = json.dumps({"idempotencyKey": idempotency_key, "jobId": job_id})
+    return job_id, state_key, len(listed), state
+
+
+def test_upload_resumes_and_cancel_a_second_job(browser, server, scene, scene_zip, first_job, screenshot_dir) -> None:
+    params = {"num_depth": 32}
+    job_id, state_key, total, state = _start_upload_elsewhere(server, scene, params, sent=4)
+    browser.get(server + "/#/new")
+    wait_for(lambda: css(browser, "#scene-checks"), "the form")
+    browser.execute_script("localStorage.setItem(arguments[0], arguments[1])", state_key, state)
+    browser.execute_script(
+        """
+        window.__notes = [];
+        new MutationObserver(() => window.__notes.push(document.getElementById('scene-checks').textContent))
+          .observe(document.getElementById('scene-checks'), {childList: true, characterData: true, subtree: true});
+        """
+    )
+    resumed = submit_through_form(browser, server, scene_zip, params, open_page=False)
+    assert resumed == job_id, "the dashboard made a new job instead of resuming the interrupted upload"
+    notes = " ".join(browser.execute_script("return window.__notes") or [])
+    assert f"resuming the upload of job {job_id}: 4 of {total} files already sent" in notes, notes
+    assert api_json(server, f"/jobs/{job_id}")["input"]["files"] == total
+    assert browser.execute_script("return localStorage.getItem(arguments[0])", state_key) is None
     wait_for(lambda: css(browser, ".job-actions [data-action='cancel']:not([disabled])"), "the cancel button")
     css(browser, ".job-actions [data-action='cancel']")[0].click()
     confirm(browser)
