@@ -222,10 +222,14 @@ def test_viewer_draws_the_cloud(browser, first_job, screenshot_dir) -> None:
     browser.execute_script("document.getElementById('gt-toggle').click()")
     wait_for(lambda: "ground truth" in css(browser, "#viewer-status")[0].text, "the ground-truth cloud")
     assert green_pixels(browser) > before + 500
-    browser.execute_script("document.getElementById('frusta-toggle').click()")
+    # Toggled off, it is gone again.
+    browser.execute_script("document.getElementById('gt-toggle').click()")
+    assert green_pixels(browser) < before + 100
+    assert "ground truth" not in css(browser, "#viewer-status")[0].text
+    # The screenshot: the fused cloud, the cameras and the ground truth.
     browser.execute_script(
+        "document.getElementById('frusta-toggle').click(); document.getElementById('gt-toggle').click();"
         "const s = document.getElementById('point-size'); s.value = 3; s.dispatchEvent(new Event('input'));"
-        "document.getElementById('gt-toggle').click();"
     )
     box = css(browser, "#viewer")[0]
     browser.execute_script("arguments[0].scrollIntoView()", box)

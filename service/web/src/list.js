@@ -84,7 +84,7 @@ export function renderList(root) {
       cells.views.textContent = `${j.views_done} / ${j.views_total}`;
       cells.eta.textContent = j.status === "running" ? formatSeconds(j.eta_seconds) : "–";
       bar.set(j.percent);
-      cells.actions.replaceChildren(...jobActions(j, (gone) => (gone ? refresh() : refresh())));
+      cells.actions.replaceChildren(...jobActions(j, () => refresh()));
       tr.dataset.status = j.status;
       tr.dataset.percent = String(j.percent);
     };

@@ -120,7 +120,8 @@ export class CloudViewer {
     this.scene.add(this.points);
     geometry.computeBoundingSphere();
     this.canvas.dataset.points = String(kept);
-    this.status.textContent = kept < total ? `${kept.toLocaleString()} of ${total.toLocaleString()} points (decimated by the server)` : `${total.toLocaleString()} points`;
+    this.fusedText = kept < total ? `${kept.toLocaleString()} of ${total.toLocaleString()} points (decimated by the server)` : `${total.toLocaleString()} points`;
+    this.showStatus();
     this.render();
   }
 
@@ -171,10 +172,16 @@ export class CloudViewer {
       const { geometry, kept } = await loadCloud(this.jobId, "gt", this.budget);
       this.gt = new THREE.Points(geometry, this.gtMaterial);
       this.scene.add(this.gt);
-      this.status.textContent = `ground truth: ${kept.toLocaleString()} points (green)`;
+      this.gtText = `ground truth: ${kept.toLocaleString()} points (green)`;
     }
     if (this.gt) this.gt.visible = on;
+    this.showStatus();
     this.render();
+  }
+
+  showStatus() {
+    const gt = this.gt && this.gt.visible ? ` · ${this.gtText}` : "";
+    this.status.textContent = `${this.fusedText || ""}${gt}`;
   }
 
   dispose() {
