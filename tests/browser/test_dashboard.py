@@ -160,13 +160,34 @@ def test_local_checks_refuse_a_bad_scene_before_upload(browser, server, scene, t
                 zf.write(path, path.relative_to(scene).as_posix())
     before = api_json(server, "/jobs")["total"]
     browser.get(server + "/#/new")
-    wait_for(lambda: css(browser, "#pick-archive"), "the form")
-    css(browser, "#pick-archive")[0].send_keys(str(broken))
-    wait_for(lambda: "files" in css(browser, "#scene-summary")[0].text, "the scene summary")
+    wait_for(lambda: css(browser, "#drop"), "the form")
+    # Dropped on the drop zone: a file the page did not pick itself, in a drop event's DataTransfer.
+    browser.execute_script(
+        "const i = document.createElement('input'); i.type = 'file'; i.id = 'test-file'; document.body.append(i);"
+    )
+    css(browser, "#test-file")[0].send_keys(str(broken))
+    browser.execute_script(
+        """
+        const dt = new DataTransfer();
+        dt.items.add(document.getElementById('test-file').files[0]);
+        document.getElementById('drop').dispatchEvent(new DragEvent('drop', {dataTransfer: dt, bubbles: true}));
+        """
+    )
+    wait_for(lambda: "broken.zip" in css(browser, "#scene-summary")[0].text, "the dropped scene's summary")
     css(browser, "#submit")[0].click()
     text = wait_for(lambda: css(browser, "#scene-checks.bad")[0].text, "the local check's message")
     assert "pair.txt" in text and "missing" in text
     assert api_json(server, "/jobs")["total"] == before, "a scene refused here must not reach the server"
+
+
+def test_a_picked_folder_is_listed_as_a_scene(browser, server, scene) -> None:
+    browser.get(server + "/#/new")
+    wait_for(lambda: css(browser, "#pick-folder"), "the form")
+    css(browser, "#pick-folder")[0].send_keys(str(scene))
+    text = wait_for(lambda: css(browser, "#scene-summary")[0].text, "the folder's summary")
+    expected = sum(1 for p in scene.rglob("*") if p.is_file())
+    assert f"{scene.name}: {expected} files, {VIEWS} views" in text, text
+    assert not css(browser, "#submit")[0].get_attribute("disabled")
 
 
 def test_demo_job_reaches_100_percent_live(first_job, server) -> None:
