@@ -25,3 +25,7 @@ class CheckpointError(MVSError):
 
 class ShapeError(MVSError, ValueError):
     """A tensor or array does not have the documented shape."""
+
+
+class SfmError(SceneError):
+    """Structure from motion could not recover usable cameras from the photos (the message says which to add or drop)."""

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from mvs.errors import CheckpointError, ConfigError, MVSError, SceneError
+from mvs.errors import CheckpointError, ConfigError, MVSError, SceneError, SfmError
 
 # Exit codes: 0 success, 1 unexpected error, 2 usage (typer), then one per failure kind.
 EXIT_SCENE = 3
@@ -11,6 +11,7 @@ EXIT_CHECKPOINT = 5
 EXIT_ENGINE = 6
 
 ERROR_TABLE: list[tuple[type[BaseException], int, str]] = [
+    (SfmError, EXIT_SCENE, "structure from motion failed"),
     (SceneError, EXIT_SCENE, "bad scene"),
     (ConfigError, EXIT_CONFIG, "bad configuration"),
     (CheckpointError, EXIT_CHECKPOINT, "bad checkpoint"),

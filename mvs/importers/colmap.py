@@ -606,6 +606,8 @@ def import_colmap(
     image_dir: str | Path | None = None,
     box: tuple[np.ndarray, np.ndarray] | None = None,
     depth_range: tuple[float, float] | None = None,
+    source_format: str = "colmap",
+    source: str | None = None,
 ) -> ImportResult:
     """Convert a COLMAP model (text or binary, undistorted images) into an MVSNet scene.
 
@@ -619,6 +621,8 @@ def import_colmap(
         image_dir: the image folder, when not found next to the model.
         box: ``(box_min, box_max)``, each (3,), a world bounding box.
         depth_range: one range for every view.
+        source_format: recorded in ``import.json`` (``images`` when the model came from :mod:`mvs.sfm`).
+        source: recorded in ``import.json`` (default: the model folder).
 
     Raises:
         SceneError, CameraError, ConfigError: as :func:`read_model`, :func:`calibrated_images`
@@ -635,5 +639,10 @@ def import_colmap(
         depth_range=depth_range,
     )
     return write_scene(
-        images, geometry, out_dir, options or ImportOptions(), source_format="colmap", source=str(model_dir)
+        images,
+        geometry,
+        out_dir,
+        options or ImportOptions(),
+        source_format=source_format,
+        source=source or str(model_dir),
     )

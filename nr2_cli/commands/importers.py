@@ -1,4 +1,4 @@
-"""``nr2 import colmap|middlebury|strecha SRC --out DIR``: convert calibrated photo sets to MVSNet scenes."""
+"""``nr2 import colmap|middlebury|strecha|images SRC --out DIR``: convert photo sets to MVSNet scenes."""
 
 from __future__ import annotations
 
@@ -8,11 +8,14 @@ import numpy as np
 import typer
 
 from mvs.importers.colmap import import_colmap
+from mvs.importers.images import import_images
 from mvs.importers.montage import write_montage
 from mvs.importers.projection_sets import import_projection_set
 from mvs.importers.scene_writer import ImportOptions, ImportResult
 from mvs.importers.strecha import import_strecha
 from mvs.io.cams import DEFAULT_NUM_DEPTH
+from mvs.sfm.options import CAMERA_MODELS, SfmOptions
+from mvs.sfm.reconstruct import SfmProgress
 from nr2_cli.output import emit_json, info, result
 
 import_app = typer.Typer(
@@ -171,6 +174,59 @@ def strecha_cmd(
         box=_box(bbox),
         depth_range=depth_range,
     )
+    _report(summary, as_json, montage)
+
+
+@import_app.command("images")
+def images_cmd(
+    src: Path = typer.Argument(..., help="Folder of JPEG/PNG photos of one scene (no cameras needed)."),
+    out: Path = OUT,
+    max_dim: int | None = typer.Option(
+        1600, "--max-dim", help="Longest side for feature extraction and for the undistorted scene images."
+    ),
+    matcher: str = typer.Option(
+        "exhaustive", "--matcher", help="exhaustive (every pair, unordered photos) or sequential (name order)."
+    ),
+    overlap: int = typer.Option(10, "--overlap", help="Sequential matching: photos ahead each photo is matched with."),
+    camera_model: str = typer.Option(
+        "SIMPLE_RADIAL", "--camera-model", help=f"COLMAP camera model to refine: {', '.join(CAMERA_MODELS)}."
+    ),
+    camera_mode: str = typer.Option(
+        "auto",
+        "--camera-mode",
+        help="single (one camera for all), per-image, or auto (single when sizes and EXIF agree).",
+    ),
+    num_src: int = NUM_SRC,
+    margin: float | None = MARGIN,
+    num_depth: int = NUM_DEPTH,
+    force: bool = FORCE,
+    montage: Path | None = MONTAGE,
+    as_json: bool = JSON,
+) -> None:
+    """Recover cameras for plain photos with structure from motion (pycolmap), then import them.
+
+    Features, matching, incremental mapping and undistortion to a pinhole camera; depth ranges from the
+    1st/99th percentiles of the sparse points each view sees (widened by --margin); pair.txt from shared
+    points. The sparse model stays in SCENE/sparse (readable by `nr2 import colmap`), the per-photo report
+    in SCENE/sfm.json. EXIF focal lengths are the starting values when the photos have them.
+    """
+    sfm = SfmOptions(
+        max_dim=max_dim, matcher=matcher, overlap=overlap, camera_model=camera_model, camera_mode=camera_mode
+    )
+
+    def progress(event: SfmProgress) -> None:
+        if event.step != "features" or event.done in (1, event.total) or event.done % 10 == 0:
+            info(event.message)
+
+    summary, sfm_result = import_images(
+        src, out, _options(None, num_src, margin, num_depth, force), sfm, progress=progress
+    )
+    if not as_json:
+        steps = ", ".join(f"{k} {v:.1f} s" for k, v in sfm_result.seconds.items())
+        result(
+            f"structure from motion: {len(sfm_result.registered)} of {len(sfm_result.photos)} photos registered, "
+            f"{sfm_result.points} points, reprojection error {sfm_result.reprojection_error:.2f} px ({steps})"
+        )
     _report(summary, as_json, montage)
 
 

@@ -1,0 +1,210 @@
+"""Structure-from-motion benchmark: accuracy against laser-registered cameras, time per image, growth with count.
+
+Three parts, each on the data in ``../shared/data`` (skipped with a note when it is absent):
+
+1. ``accuracy``: ``strecha_fountain-P11`` from its images alone (:func:`mvs.importers.images.import_images`,
+   exhaustive matching) at 1600 px and 800 px; the recovered cameras are aligned to the data set's
+   laser-registered cameras by a similarity (:mod:`mvs.sfm.alignment`) and every view's rotation error and
+   centre error (relative to the scene extent, the largest distance between two true camera centres) are listed.
+2. ``growth``: the first 3, 6 and 11 fountain photos at 800 px with exhaustive and with sequential matching
+   (overlap 3): seconds per step and per image.
+3. ``temple``: ``middlebury_templeSparseRing`` (16 views of a small object on black, 640x480): what registers
+   and how well, against the data set's projection matrices.
+
+Run (the per-image times assume the machine to itself):
+
+    .venv/bin/python benchmarks/sfm_benchmark.py --out docs/sfm_benchmark.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from mvs.errors import SfmError  # noqa: E402
+from mvs.importers.images import import_images  # noqa: E402
+from mvs.importers.projection_sets import read_projection_set  # noqa: E402
+from mvs.importers.scene_writer import ImportOptions  # noqa: E402
+from mvs.importers.strecha import read_strecha  # noqa: E402
+from mvs.io.cams import read_cam  # noqa: E402
+from mvs.sfm.alignment import pose_errors  # noqa: E402
+from mvs.sfm.options import SfmOptions  # noqa: E402
+
+DATA = ROOT.parent.parent / "shared" / "data"
+FOUNTAIN = DATA / "strecha_fountain-P11"
+TEMPLE = DATA / "middlebury_templeSparseRing"
+
+
+def run(photo_dir: Path, options: SfmOptions, work: Path, tag: str):
+    """import_images into work/tag; returns (summary, sfm result, wall seconds)."""
+    start = time.perf_counter()
+    summary, result = import_images(photo_dir, work / tag, ImportOptions(), options)
+    return summary, result, time.perf_counter() - start
+
+
+def errors_against(summary, reference: dict[str, np.ndarray], scene: Path):
+    """Pose errors of the imported views against reference world->camera transforms, by source name."""
+    names = [v.name for v in summary.views]
+    sfm = np.stack([read_cam(scene / "cams" / f"{v.id:08d}_cam.txt").cam_T_world for v in summary.views])
+    ref = np.stack([reference[n] for n in names])
+    return names, pose_errors(sfm, ref)
+
+
+def subset(photos: Path, count: int, dest: Path) -> Path:
+    dest.mkdir(parents=True, exist_ok=True)
+    for path in sorted(photos.glob("*.jpg"))[:count]:
+        os.link(path, dest / path.name) if not (dest / path.name).exists() else None
+    return dest
+
+
+def accuracy(work: Path, lines: list[str], record: dict) -> None:
+    truth = {im.name: im.cam_T_world for im in read_strecha(FOUNTAIN)}
+    lines += ["## 1. fountain-P11 from images alone vs its laser-registered cameras", ""]
+    for max_dim in (1600, 800):
+        summary, result, seconds = run(FOUNTAIN / "images", SfmOptions(max_dim=max_dim), work, f"fountain{max_dim}")
+        names, err = errors_against(summary, truth, work / f"fountain{max_dim}")
+        record[f"fountain_{max_dim}"] = {
+            "registered": len(result.registered),
+            "photos": len(result.photos),
+            "seconds": seconds,
+            "steps": result.seconds,
+            "points": result.points,
+            "reprojection_error_px": result.reprojection_error,
+            "rotation_deg": err.rotation_deg.tolist(),
+            "centre_relative": err.centre_relative.tolist(),
+            "extent": err.extent,
+            "names": names,
+        }
+        lines += [
+            f"### {max_dim} px: {len(result.registered)} of {len(result.photos)} registered, {result.points} points, "
+            f"reprojection error {result.reprojection_error:.3f} px, {seconds:.1f} s in all "
+            f"({seconds / len(result.photos):.2f} s per image: "
+            + ", ".join(f"{k} {v:.1f} s" for k, v in result.seconds.items())
+            + ")",
+            "",
+            "| view | rotation error (deg) | centre error (% of extent) |",
+            "|---|---:|---:|",
+        ]
+        for name, r, c in zip(names, err.rotation_deg, err.centre_relative, strict=True):
+            lines.append(f"| {name} | {r:.3f} | {100 * c:.3f} |")
+        lines += [
+            f"| **median** | **{np.median(err.rotation_deg):.3f}** | **{100 * np.median(err.centre_relative):.3f}** |",
+            f"| max | {err.rotation_deg.max():.3f} | {100 * err.centre_relative.max():.3f} |",
+            "",
+            f"Scene extent (largest distance between two true camera centres): {err.extent:.3f} m; "
+            f"similarity scale {err.similarity.scale:.4f}.",
+            "",
+        ]
+
+
+def growth(work: Path, lines: list[str], record: dict) -> None:
+    lines += [
+        "## 2. Time per image and growth with the image count (fountain photos, 800 px)",
+        "",
+        "| photos | matcher | features (s) | matching (s) | mapping (s) | undistortion (s) | total (s) "
+        "| s / image | registered |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for count in (3, 6, 11):
+        photos = subset(FOUNTAIN / "images", count, work / f"photos{count}")
+        for matcher in ("exhaustive", "sequential"):
+            options = SfmOptions(max_dim=800, matcher=matcher, overlap=3)
+            _, result, seconds = run(photos, options, work, f"grow{count}{matcher}")
+            s = result.seconds
+            record[f"growth_{count}_{matcher}"] = {"seconds": seconds, "steps": s, "registered": len(result.registered)}
+            lines.append(
+                f"| {count} | {matcher} | {s['features']:.2f} | {s['matching']:.2f} | {s['mapping']:.2f} | "
+                f"{s['undistortion']:.2f} | {seconds:.2f} | {seconds / count:.2f} | {len(result.registered)} |"
+            )
+    lines.append("")
+
+
+def temple(work: Path, lines: list[str], record: dict) -> None:
+    truth = {im.name: im.cam_T_world for im in read_projection_set(TEMPLE / "templeSR_par.txt")}
+    lines += ["## 3. Middlebury templeSparseRing (16 views, 640x480)", ""]
+    for matcher in ("exhaustive",):
+        try:
+            summary, result, seconds = run(TEMPLE, SfmOptions(max_dim=None, matcher=matcher), work, "temple")
+        except SfmError as exc:
+            record["temple"] = {"error": str(exc)}
+            lines += [f"SfM failed: {exc}", ""]
+            return
+        names, err = errors_against(summary, truth, work / "temple")
+        record["temple"] = {
+            "registered": result.registered,
+            "unregistered": result.unregistered,
+            "parts": result.parts,
+            "per_photo": result.to_dict()["per_photo"],
+            "rotation_deg": err.rotation_deg.tolist(),
+            "centre_relative": err.centre_relative.tolist(),
+            "names": names,
+            "warnings": result.warnings,
+            "seconds": seconds,
+            "points": result.points,
+        }
+        lines += [
+            f"{len(result.registered)} of {len(result.photos)} registered ({seconds:.1f} s, {result.points} points); "
+            f"models: {[len(p) for p in result.parts]}; unregistered: {result.unregistered or 'none'}",
+            "",
+            "| photo | features | matched photos | registered | rotation error (deg) | centre error (% of extent) |",
+            "|---|---:|---:|---|---:|---:|",
+        ]
+        by_name = dict(zip(names, zip(err.rotation_deg, err.centre_relative, strict=True), strict=True))
+        for p in result.photos:
+            r, c = by_name.get(p.name, (None, None))
+            lines.append(
+                f"| {p.name} | {p.features} | {p.matched_photos} | {'yes' if p.part == 0 else 'no'} | "
+                + (f"{r:.3f} | {100 * c:.3f} |" if r is not None else "- | - |")
+            )
+        lines += ["", *[f"warning: {w}" for w in result.warnings], ""]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", type=Path, default=ROOT / "docs" / "sfm_benchmark.md")
+    parser.add_argument("--parts", default="accuracy,growth,temple")
+    args = parser.parse_args()
+    import pycolmap
+
+    lines = [
+        "# Structure from motion (pycolmap) on the 2-core machine",
+        "",
+        f"Generated by `benchmarks/sfm_benchmark.py` on {platform.node() or 'this machine'}: "
+        f"{os.cpu_count()} CPU cores, pycolmap {pycolmap.__version__}, CPU SIFT, Python {platform.python_version()}.",
+        "",
+    ]
+    record: dict = {"cpu_count": os.cpu_count(), "pycolmap": pycolmap.__version__}
+    work = Path(tempfile.mkdtemp(prefix="nr2-sfm-bench-"))
+    try:
+        if not FOUNTAIN.is_dir():
+            lines.append(f"{FOUNTAIN} is absent: nothing measured.")
+        else:
+            parts = args.parts.split(",")
+            if "accuracy" in parts:
+                accuracy(work, lines, record)
+            if "growth" in parts:
+                growth(work, lines, record)
+            if "temple" in parts and TEMPLE.is_dir():
+                temple(work, lines, record)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("\n".join(lines) + "\n")
+    args.out.with_suffix(".json").write_text(json.dumps(record, indent=2) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

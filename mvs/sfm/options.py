@@ -1,0 +1,59 @@
+"""Settings of one structure-from-motion run."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from mvs.errors import ConfigError
+
+Matcher = Literal["exhaustive", "sequential"]
+MATCHERS: tuple[str, ...] = ("exhaustive", "sequential")
+CAMERA_MODELS: tuple[str, ...] = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "SIMPLE_PINHOLE", "PINHOLE")
+"""COLMAP camera models offered (the mapper refines them; undistortion then makes a pinhole)."""
+CAMERA_MODES: tuple[str, ...] = ("auto", "single", "per-image")
+
+
+@dataclass(frozen=True)
+class SfmOptions:
+    """How to run structure from motion.
+
+    Attributes:
+        max_dim: longest image side (pixels) for feature extraction and for the undistorted images
+            (None: full size).
+        matcher: ``exhaustive`` (every pair: best for unordered photos, grows with the square of the
+            count) or ``sequential`` (each photo with the next ``overlap`` in name order, for videos and walks).
+        overlap: photos ahead that sequential matching pairs each photo with.
+        camera_model: the COLMAP model the mapper refines.
+        camera_mode: ``single`` (one camera shared by every photo), ``per-image``, or ``auto``:
+            single when every photo has the same size and the same EXIF focal length (or none).
+        max_features: SIFT features kept per image.
+        min_registered: fewest registered photos for a usable result.
+        num_threads: CPU threads (-1: every core).
+        seed: random seed of the mapper (fixed for repeatable runs).
+    """
+
+    max_dim: int | None = 1600
+    matcher: Matcher = "exhaustive"
+    overlap: int = 10
+    camera_model: str = "SIMPLE_RADIAL"
+    camera_mode: str = "auto"
+    max_features: int = 8192
+    min_registered: int = 3
+    num_threads: int = -1
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.max_dim is not None and self.max_dim < 64:
+            raise ConfigError(f"SfM max_dim must be >= 64 pixels, got {self.max_dim}")
+        if self.matcher not in MATCHERS:
+            raise ConfigError(f"matcher must be one of {', '.join(MATCHERS)}, got {self.matcher!r}")
+        if self.camera_model not in CAMERA_MODELS:
+            raise ConfigError(f"camera model must be one of {', '.join(CAMERA_MODELS)}, got {self.camera_model!r}")
+        if self.camera_mode not in CAMERA_MODES:
+            raise ConfigError(f"camera mode must be one of {', '.join(CAMERA_MODES)}, got {self.camera_mode!r}")
+        if self.overlap < 1 or self.max_features < 100 or self.min_registered < 2:
+            raise ConfigError(
+                f"need overlap >= 1, max_features >= 100, min_registered >= 2; got {self.overlap}, "
+                f"{self.max_features}, {self.min_registered}"
+            )
