@@ -36,6 +36,7 @@ class JobStage(StrEnum):
     upload = "upload"
     queued = "queued"
     prepare = "prepare"
+    sfm = "sfm"
     depth = "depth"
     fusion = "fusion"
     metrics = "metrics"
@@ -47,13 +48,17 @@ STAGE_PERCENT: dict[JobStage, tuple[float, float]] = {
     JobStage.upload: (0.0, 0.0),
     JobStage.queued: (0.0, 0.0),
     JobStage.prepare: (0.0, 2.0),
+    JobStage.sfm: (2.0, 20.0),
     JobStage.depth: (2.0, 85.0),
     JobStage.fusion: (85.0, 95.0),
     JobStage.metrics: (95.0, 98.0),
     JobStage.store: (98.0, 100.0),
     JobStage.done: (100.0, 100.0),
 }
-"""Percent range of each stage: progress is ``lo + (hi - lo) * fraction`` and never goes down."""
+"""Percent range of each stage: progress is ``lo + (hi - lo) * fraction`` and never goes down.
+
+``sfm`` runs only for a scene of photos without cameras; after it the percent stays at its end until the
+depth stage passes it."""
 
 
 FusionMode = Literal["nr2", "d2hc", "fixed"]
@@ -68,6 +73,7 @@ FUSION_MODES: tuple[str, ...] = get_args(FusionMode)
 """The fusion modes as a tuple, in the order of :data:`FusionMode`."""
 
 Precision = Literal["auto", "fp32", "fp16", "bf16"]
+SfmMatcher = Literal["exhaustive", "sequential"]
 
 
 class JobParams(BaseModel):
@@ -91,6 +97,17 @@ class JobParams(BaseModel):
     num_src: int = Field(4, ge=1, le=10, description="Source views per reference view.")
     fusion: FusionMode = Field("nr2", description="Fusion of the depth maps into one point cloud.")
     precision: Precision = Field("auto", description="Arithmetic of the network on the worker's device.")
+    sfm_max_dim: int = Field(
+        1600,
+        ge=64,
+        le=8192,
+        description="Photos without cameras: longest side for structure from motion (features, undistorted images).",
+    )
+    sfm_matcher: SfmMatcher = Field(
+        "exhaustive",
+        description="Photos without cameras: match every pair (exhaustive) or each photo with its next ones "
+        "in name order (sequential, for walks and videos).",
+    )
 
     @field_validator("views")
     @classmethod
@@ -112,6 +129,7 @@ class JobTimings(BaseModel):
     upload_seconds: float | None = Field(None, description="Creation to commit.")
     queued_seconds: float | None = Field(None, description="Commit to the first start on a worker.")
     prepare_seconds: float | None = None
+    sfm_seconds: float | None = Field(None, description="Structure from motion (photos without cameras only).")
     depth_seconds: float | None = Field(None, description="Depth stage of the last attempt.")
     fusion_seconds: float | None = None
     metrics_seconds: float | None = None
@@ -126,6 +144,20 @@ class JobInput(BaseModel):
     files: int = 0
     bytes: int = 0
     views: int | None = Field(None, description="Views of the scene, known after commit.")
+
+
+class SfmStatus(BaseModel):
+    """Structure from motion of a job submitted as photos without cameras (stage ``sfm``)."""
+
+    step: Literal["features", "matching", "mapping", "undistortion", "done"]
+    photos: int = Field(description="Photos uploaded.")
+    features_done: int = Field(0, description="Photos whose SIFT features are extracted.")
+    verified_pairs: int | None = Field(None, description="Photo pairs with geometrically verified matches.")
+    registered: int = Field(0, description="Photos with a recovered camera so far.")
+    points: int | None = Field(None, description="Sparse points of the model used.")
+    unregistered: list[str] = Field(default_factory=list, description="Photos left out (no camera).")
+    dropped: list[str] = Field(default_factory=list, description="Photos only in smaller, unused models.")
+    warnings: list[str] = Field(default_factory=list, description="Photos to add or drop, and why.")
 
 
 class Job(BaseModel):
@@ -146,6 +178,7 @@ class Job(BaseModel):
     attempts: int = Field(0, description="Times a worker started the job.")
     input: JobInput = Field(default_factory=JobInput)
     timings: JobTimings = Field(default_factory=JobTimings)
+    sfm: SfmStatus | None = Field(None, description="Structure-from-motion progress; null for scenes with cameras.")
     created_at: datetime
     updated_at: datetime
     committed_at: datetime | None = None

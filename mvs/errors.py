@@ -28,4 +28,4 @@ class ShapeError(MVSError, ValueError):
 
 
 class SfmError(SceneError):
-    """Structure from motion could not recover usable cameras from the photos (the message says which to add or drop)."""
+    """Structure from motion found no usable cameras for the photos (the message names the photos to add or drop)."""

@@ -20,6 +20,7 @@ from pathlib import Path, PurePosixPath
 
 from mvs.errors import SceneError
 from mvs.scene import CAM_DIR, CAM_NAME, GT_DEPTH_DIR, GT_POINTS_FILE, IMAGE_DIR, IMAGE_NAME, PAIR_FILE, load_scene
+from mvs.sfm.photos import list_photos
 from nr2_client.client import sha256_of
 
 _GT_DEPTH_NAME = re.compile(r"^\d{8}\.pfm$")
@@ -147,7 +148,9 @@ def open_scene(source: str | Path, views: Sequence[int] | None = None, work_dir:
     """Validate a scene folder or archive with :func:`mvs.scene.load_scene` and list its files.
 
     Args:
-        source: a scene folder (``images/``, ``cams/``, ``pair.txt``) or an archive of one.
+        source: a scene folder (``images/``, ``cams/``, ``pair.txt``) or an archive of one; or photos
+            without cameras, directly in the folder or in its ``images/`` (the server runs structure
+            from motion first), sent as ``images/NAME``.
         views: the views the job will reconstruct (None: all), checked like the server does.
         work_dir: where to unpack an archive (default: the system's temporary folder).
 
@@ -168,6 +171,8 @@ def open_scene(source: str | Path, views: Sequence[int] | None = None, work_dir:
     else:
         raise SceneError(f"{source}: no such scene folder or archive")
     try:
+        if not (root / CAM_DIR).exists() and not (root / PAIR_FILE).exists():
+            return _photo_scene(source, root, views, temporary)
         scene = load_scene(root, views=views)
         files, left_out = [], []
         for path in sorted(p for p in root.rglob("*") if p.is_file()):
@@ -182,3 +187,20 @@ def open_scene(source: str | Path, views: Sequence[int] | None = None, work_dir:
         if temporary is not None:
             shutil.rmtree(temporary, ignore_errors=True)
         raise
+
+
+def _photo_scene(source: Path, root: Path, views: Sequence[int] | None, temporary: Path | None) -> LocalScene:
+    """Photos without cameras (:func:`mvs.sfm.photos.list_photos` checks them), uploaded as ``images/NAME``.
+
+    Raises:
+        SceneError: ``views`` given (ids exist only after structure from motion), or bad photos.
+    """
+    if views is not None:
+        raise SceneError(
+            f"{source}: photos without cameras get view ids only after structure from motion; drop the views parameter"
+        )
+    photos = list_photos(root)
+    sent = {p.path for p in photos}
+    files = [SceneFile(f"{IMAGE_DIR}/{p.name}", p.path, p.path.stat().st_size, sha256_of(p.path)) for p in photos]
+    left_out = sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file() and p not in sent)
+    return LocalScene(source, root, files, len(photos), len(photos), left_out, temporary)

@@ -14,4 +14,4 @@ PY=${PYTHON:-python3}
 .venv/bin/pip install -q --upgrade pip
 # Pinned torch first: the CPU build; any other request pulls a multi-GB CUDA build.
 .venv/bin/pip install -q torch==2.13.0
-.venv/bin/pip install -q -e '.[dev]'
+.venv/bin/pip install -q -e '.[dev,sfm]'

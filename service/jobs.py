@@ -32,6 +32,7 @@ from api_schemas.jobs import (
     JobTimings,
     LogLine,
     LogPage,
+    SfmStatus,
     UploadedFile,
 )
 from service.context import Services
@@ -82,6 +83,7 @@ def job_view(row: JobRow, fusion_seconds_per_view: float | None = None, now: dat
         attempts=row.attempts,
         input=JobInput(files=row.input_files, bytes=row.input_bytes, views=row.input_views),
         timings=timings,
+        sfm=SfmStatus.model_validate(row.timings["sfm"]) if (row.timings or {}).get("sfm") else None,
         created_at=row.created_at,
         updated_at=row.updated_at,
         committed_at=row.committed_at,
@@ -277,12 +279,41 @@ def validate_scene(scene_dir: Path, entries: list[FileEntry], params: JobParams,
     images = sum(1 for e in entries if e.path.startswith("images/"))
     if images > max_views:
         raise InvalidUpload(f"the scene has {images} images, more than the limit of {max_views} views per job")
+    if not any(e.path.startswith("cams/") or e.path == "pair.txt" for e in entries):
+        return validate_photos(scene_dir, entries, params)
     try:
         scene = load_scene(scene_dir, views=params.views)
     except MVSError as exc:
         message = str(exc).replace(f"{scene_dir}/", "").replace(str(scene_dir), "the scene")
         raise InvalidScene(message) from None
     return len(scene.views), images
+
+
+def validate_photos(scene_dir: Path, entries: list[FileEntry], params: JobParams) -> tuple[int, int]:
+    """Check a scene of photos without cameras (the worker runs structure from motion first).
+
+    Raises:
+        InvalidRequest: ``views`` given (view ids exist only after structure from motion).
+        InvalidScene: files other than photos, fewer than 3 photos, unreadable or badly named photos.
+    """
+    from mvs.errors import MVSError
+    from mvs.sfm.photos import list_photos
+
+    others = sorted(e.path for e in entries if not e.path.startswith("images/"))
+    if others:
+        raise InvalidScene(
+            f"a scene without cameras (no cams/ or pair.txt) may hold only photos in images/; found "
+            f"{', '.join(others[:5])}: add the cameras and pair.txt, or remove these files"
+        )
+    if params.views is not None:
+        raise InvalidRequest(
+            "params.views cannot be used with photos without cameras: view ids are given after structure from motion"
+        )
+    try:
+        photos = list_photos(scene_dir / "images")
+    except MVSError as exc:
+        raise InvalidScene(str(exc).replace(f"{scene_dir}/", "").replace(str(scene_dir), "the scene")) from None
+    return len(photos), len(photos)
 
 
 def enqueue(services: Services, job_id: str) -> bool:

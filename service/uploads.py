@@ -36,6 +36,11 @@ MAX_PARAMS_BYTES = 64 * 1024
 
 SCENE_PATTERNS: list[tuple[re.Pattern[str], str]] = [
     (re.compile(r"^images/\d{8}\.(jpg|jpeg|png)$", re.IGNORECASE), "images/{id:08d}.jpg|jpeg|png"),
+    # Photos without cameras (no cams/, no pair.txt): any plain name, as mvs.sfm.photos.PHOTO_NAME accepts.
+    (
+        re.compile(r"^images/[A-Za-z0-9][A-Za-z0-9._+-]{0,200}\.(jpg|jpeg|png)$", re.IGNORECASE),
+        "images/NAME.jpg|jpeg|png (photos without cameras)",
+    ),
     (re.compile(r"^cams/\d{8}_cam\.txt$"), "cams/{id:08d}_cam.txt"),
     (re.compile(r"^pair\.txt$"), "pair.txt"),
     (re.compile(r"^gt_depths/\d{8}\.pfm$"), "gt_depths/{id:08d}.pfm"),

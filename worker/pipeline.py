@@ -31,6 +31,7 @@ from service.storage import ObjectStorage, input_key, output_key
 from service.store.jobstore import ArtifactEntry, ClaimOutcome, JobStore, LostClaim
 from service.store.tables import JobRow
 from worker.engine import Engine
+from worker.sfm_stage import SFM_DONE, SFM_PREFIX, SfmReporter, is_photo_scene, sfm_options
 
 if TYPE_CHECKING:
     from mvs.pipeline import ProgressEvent
@@ -45,7 +46,7 @@ ENGINE_STAGES = {
 }
 """Stages of ``mvs.pipeline.ProgressEvent`` -> stages of the job."""
 
-TIMED_STAGES = (JobStage.depth, JobStage.fusion, JobStage.metrics)
+TIMED_STAGES = (JobStage.sfm, JobStage.depth, JobStage.fusion, JobStage.metrics)
 """Stages whose duration goes into the job's timings when the next stage starts."""
 
 
@@ -204,6 +205,8 @@ class _JobRun:
             self._download_inputs()
             self._restore_views()
             self._enter(JobStage.prepare, fraction=1.0, prepare_seconds=time.monotonic() - started)
+            if is_photo_scene(self.scene_dir):
+                self.scene_dir = self._structure_from_motion()
             self.ctx.engine.reconstruct(
                 self.scene_dir,
                 self.out_dir,
@@ -308,6 +311,61 @@ class _JobRun:
         self._enter(JobStage.depth)
         if event.view_id not in self.restored:  # a restored view is stored already
             self._store_view(event.view_id, event.view_seconds or 0.0)
+
+    # ----------------------------------------------------------------- structure from motion
+
+    def _structure_from_motion(self) -> Path:
+        """Photos without cameras: the scene SfM makes of them (or the one an earlier attempt stored)."""
+        from mvs.importers.images import import_images
+        from mvs.importers.scene_writer import ImportOptions
+        from mvs.sfm.photos import list_photos
+
+        target = self.root / "sfm_scene"
+        stored = {a.name: a for a in self.store.artifacts(self.job_id) if a.name.startswith(SFM_PREFIX)}
+        if SFM_DONE in stored:
+            self._enter(JobStage.sfm, message="structure from motion: restoring the cameras an earlier attempt made")
+            for name, art in stored.items():
+                _, digest = self.storage.download(art.key, target / name[len(SFM_PREFIX) :])
+                if digest != art.sha256:
+                    raise StorageError(f"stored {name} is damaged (SHA-256 {digest}, recorded {art.sha256})")
+            return target
+        photos = self.scene_dir / "images"
+        count = len(list_photos(photos))
+        self._enter(JobStage.sfm, message=f"structure from motion on {count} photos")
+
+        def publish(status: dict, fraction: float, message: str | None) -> None:
+            self.store.set_sfm(self.job_id, self.worker, status, fraction, message)
+
+        reporter = SfmReporter(count, publish, self._should_cancel)
+        _, result = import_images(
+            photos,
+            target,
+            ImportOptions(overwrite=True),
+            sfm_options(self.params, self.ctx.engine.threads),
+            progress=reporter,
+            work_dir=self.root / "sfm_work",
+        )
+        status = reporter.finish(result)
+        publish(
+            status.model_dump(mode="json"),
+            1.0,
+            f"structure from motion: {len(result.registered)} of {count} photos registered, {result.points} points",
+        )
+        for warning in result.warnings:
+            self.store.log(self.job_id, "warning", warning)
+        self._store_sfm_scene(target)
+        return target
+
+    def _store_sfm_scene(self, scene: Path) -> None:
+        """Store the SfM scene under ``sfm/``, its ``sfm.json`` last (the mark of a complete copy)."""
+        files = sorted((p for p in scene.rglob("*") if p.is_file()), key=lambda p: (p.name == "sfm.json", str(p)))
+        entries = []
+        for path in files:
+            name = SFM_PREFIX + path.relative_to(scene).as_posix()
+            key = output_key(self.job_id, name)
+            size, digest = self.storage.put_file(key, path)
+            entries.append(ArtifactEntry(name=name, kind="other", key=key, size=size, sha256=digest))
+        self.store.add_artifacts(self.job_id, self.worker, entries, self.attempt)
 
     # ----------------------------------------------------------------- storage
 

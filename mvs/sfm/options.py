@@ -27,6 +27,9 @@ class SfmOptions:
         camera_model: the COLMAP model the mapper refines.
         camera_mode: ``single`` (one camera shared by every photo), ``per-image``, or ``auto``:
             single when every photo has the same size and the same EXIF focal length (or none).
+        refine_principal_point: let bundle adjustment move the principal point off the image centre
+            (right for well-spread photos of one camera; with few or similar viewpoints it is poorly
+            determined, so it is off by default).
         max_features: SIFT features kept per image.
         min_registered: fewest registered photos for a usable result.
         num_threads: CPU threads (-1: every core).
@@ -38,6 +41,7 @@ class SfmOptions:
     overlap: int = 10
     camera_model: str = "SIMPLE_RADIAL"
     camera_mode: str = "auto"
+    refine_principal_point: bool = False
     max_features: int = 8192
     min_registered: int = 3
     num_threads: int = -1

@@ -42,6 +42,9 @@ class SfmProgress:
     done: int
     total: int
     message: str
+    verified_pairs: int | None = None
+    from_callback: bool = False
+    """True when reported from inside COLMAP's mapper (a callback must not raise there)."""
 
     @property
     def fraction(self) -> float:
@@ -233,16 +236,23 @@ def _map(pc: Any, db: Path, root: Path, out: Path, count: int, options: SfmOptio
     pipeline.random_seed = options.seed
     pipeline.mapper.random_seed = options.seed
     pipeline.extract_colors = True
+    pipeline.ba_refine_principal_point = options.refine_principal_point
     registered = [0]
 
     def on_pair() -> None:
         registered[0] += 2
-        progress(SfmProgress("mapping", min(registered[0], count), count, "mapping: initial pair registered"))
+        progress(
+            SfmProgress(
+                "mapping", min(registered[0], count), count, "mapping: initial pair registered", from_callback=True
+            )
+        )
 
     def on_image() -> None:
         registered[0] += 1
         done = min(registered[0], count)
-        progress(SfmProgress("mapping", done, count, f"mapping: {done} of {count} photos registered"))
+        progress(
+            SfmProgress("mapping", done, count, f"mapping: {done} of {count} photos registered", from_callback=True)
+        )
 
     progress(SfmProgress("mapping", 0, count, f"mapping: {count} photos"))
     out.mkdir(parents=True, exist_ok=True)
@@ -288,7 +298,7 @@ def run_sfm(
     _match(pc, db, len(photos), options, report)
     features, matched, exif = _database_counts(pc, db)
     verified = sum(matched.values()) // 2
-    report(SfmProgress("matching", 1, 1, f"matching: {verified} photo pairs share verified matches"))
+    report(SfmProgress("matching", 1, 1, f"matching: {verified} photo pairs share verified matches", verified))
     seconds["matching"] = time.perf_counter() - start
     start = time.perf_counter()
     models = _map(pc, db, root, work / "sparse", len(photos), options, report)

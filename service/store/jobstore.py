@@ -537,6 +537,27 @@ class JobStore:
                 self._log(session, row, "info", message, now)
             return row
 
+    def set_sfm(
+        self, job_id: str, worker: str, sfm: dict[str, Any], fraction: float, message: str | None = None
+    ) -> JobRow:
+        """Structure-from-motion progress (``api_schemas.jobs.SfmStatus`` as a dict) in stage ``sfm``.
+
+        Kept under the key ``sfm`` of the job's JSON ``timings`` column, beside the stage durations, so
+        no schema migration is needed; :func:`service.jobs.job_view` reads it back as ``Job.sfm``.
+        """
+        now = self.clock()
+        with self.db.write() as session:
+            row = self._own(session, job_id, worker)
+            lo, hi = STAGE_PERCENT[JobStage.sfm]
+            row.stage = JobStage.sfm.value
+            row.percent = round(max(row.percent, lo + (hi - lo) * min(max(fraction, 0.0), 1.0)), 2)
+            row.heartbeat_at = now
+            row.timings = {**(row.timings or {}), "sfm": sfm}
+            self._touch(row, now)
+            if message:
+                self._log(session, row, "info", message, now)
+            return row
+
     def set_views_total(self, job_id: str, worker: str, views_total: int) -> None:
         now = self.clock()
         with self.db.write() as session:

@@ -224,7 +224,7 @@ def test_bad_file_uploads(client: TestClient, services: Services, tmp_path: Path
         client.put(f"/jobs/{job_id}/files/images/00000000.jpg", content=b"GIF89a..."), 422, "not a JPEG image"
     )
     assert_problem(
-        client.put(f"/jobs/{job_id}/files/images/cat.jpg", content=b"\xff\xd8\xff"),
+        client.put(f"/jobs/{job_id}/files/images/cat.gif", content=b"GIF89a"),
         422,
         "not a file of an MVSNet scene",
     )
