@@ -108,6 +108,9 @@ class JobParams(BaseModel):
         description="Photos without cameras: match every pair (exhaustive) or each photo with its next ones "
         "in name order (sequential, for walks and videos).",
     )
+    sfm_refine_principal_point: bool = Field(
+        False, description="Photos without cameras: let bundle adjustment move the principal point off centre."
+    )
 
     @field_validator("views")
     @classmethod

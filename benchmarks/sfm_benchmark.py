@@ -10,6 +10,14 @@ Three parts, each on the data in ``../shared/data`` (skipped with a note when it
    (overlap 3): seconds per step and per image.
 3. ``temple``: ``middlebury_templeSparseRing`` (16 views of a small object on black, 640x480): what registers
    and how well, against the data set's projection matrices.
+4. ``depth``: NR2-Net depth maps of fountain views 0, 5 and 10 (192x128, 128 planes, shipped weights) from the
+   SfM scene of part 1 (800 px) and from the scene of the true cameras (``nr2 import strecha``, depth range
+   4-15 m); every pixel of the SfM map is carried into the true camera through the similarity and compared
+   with the true-camera map there (relative depth difference).
+
+Part 1 runs with ``refine_principal_point`` (the fountain's principal point is 15-17 px off the image centre,
+which a centred principal point turns into a common tilt of about 0.5 degrees) and, for contrast, without it
+at 800 px.
 
 Run (the per-image times assume the machine to itself):
 
@@ -23,26 +31,27 @@ import json
 import os
 import platform
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from mvs.errors import SfmError
+from mvs.importers.images import import_images
+from mvs.importers.projection_sets import read_projection_set
+from mvs.importers.scene_writer import ImportOptions
+from mvs.importers.strecha import import_strecha, read_strecha
+from mvs.io.cams import read_cam
+from mvs.io.pfm import read_pfm
+from mvs.pipeline import ReconstructParams, reconstruct_depths
+from mvs.sfm.alignment import pose_errors
+from mvs.sfm.options import SfmOptions
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from mvs.errors import SfmError  # noqa: E402
-from mvs.importers.images import import_images  # noqa: E402
-from mvs.importers.projection_sets import read_projection_set  # noqa: E402
-from mvs.importers.scene_writer import ImportOptions  # noqa: E402
-from mvs.importers.strecha import read_strecha  # noqa: E402
-from mvs.io.cams import read_cam  # noqa: E402
-from mvs.sfm.alignment import pose_errors  # noqa: E402
-from mvs.sfm.options import SfmOptions  # noqa: E402
-
-DATA = ROOT.parent.parent / "shared" / "data"
+DATA = ROOT.parent / "shared" / "data"
+if not DATA.is_dir():
+    DATA = Path("/work/shared/data")
 FOUNTAIN = DATA / "strecha_fountain-P11"
 TEMPLE = DATA / "middlebury_templeSparseRing"
 
@@ -72,10 +81,12 @@ def subset(photos: Path, count: int, dest: Path) -> Path:
 def accuracy(work: Path, lines: list[str], record: dict) -> None:
     truth = {im.name: im.cam_T_world for im in read_strecha(FOUNTAIN)}
     lines += ["## 1. fountain-P11 from images alone vs its laser-registered cameras", ""]
-    for max_dim in (1600, 800):
-        summary, result, seconds = run(FOUNTAIN / "images", SfmOptions(max_dim=max_dim), work, f"fountain{max_dim}")
-        names, err = errors_against(summary, truth, work / f"fountain{max_dim}")
-        record[f"fountain_{max_dim}"] = {
+    for max_dim, refine in ((1600, True), (800, True), (800, False)):
+        tag = f"fountain{max_dim}" + ("" if refine else "_centred")
+        options = SfmOptions(max_dim=max_dim, refine_principal_point=refine)
+        summary, result, seconds = run(FOUNTAIN / "images", options, work, tag)
+        names, err = errors_against(summary, truth, work / tag)
+        record[tag] = {
             "registered": len(result.registered),
             "photos": len(result.photos),
             "seconds": seconds,
@@ -87,8 +98,10 @@ def accuracy(work: Path, lines: list[str], record: dict) -> None:
             "extent": err.extent,
             "names": names,
         }
+        pp = "principal point refined" if refine else "principal point fixed at the image centre (the default)"
         lines += [
-            f"### {max_dim} px: {len(result.registered)} of {len(result.photos)} registered, {result.points} points, "
+            f"### {max_dim} px, {pp}: {len(result.registered)} of {len(result.photos)} registered, "
+            f"{result.points} points, "
             f"reprojection error {result.reprojection_error:.3f} px, {seconds:.1f} s in all "
             f"({seconds / len(result.photos):.2f} s per image: "
             + ", ".join(f"{k} {v:.1f} s" for k, v in result.seconds.items())
@@ -171,10 +184,78 @@ def temple(work: Path, lines: list[str], record: dict) -> None:
         lines += ["", *[f"warning: {w}" for w in result.warnings], ""]
 
 
+def depth_agreement(sfm_dir: Path, true_dir: Path, view: int, sim) -> dict:
+    """Carry every pixel of the SfM depth map into the true camera and compare depths there."""
+    d_sfm = read_pfm(sfm_dir / "depths" / f"{view:08d}.pfm").astype(np.float64)
+    d_true = read_pfm(true_dir / "depths" / f"{view:08d}.pfm").astype(np.float64)
+    cam_sfm = read_cam(sfm_dir / "cams" / f"{view:08d}_cam.txt")
+    cam_true = read_cam(true_dir / "cams" / f"{view:08d}_cam.txt")
+    rows, cols = np.nonzero(d_sfm > 0)
+    z = d_sfm[rows, cols]
+    rays = np.linalg.inv(cam_sfm.K) @ np.stack([cols, rows, np.ones_like(z)])  # engine: pixel centres at integers
+    world_sfm = (np.linalg.inv(cam_sfm.cam_T_world) @ np.vstack([rays * z, np.ones_like(z)]))[:3].T
+    world = sim.apply(world_sfm)
+    cam = cam_true.cam_T_world[:3, :3] @ world.T + cam_true.cam_T_world[:3, 3:4]
+    pix = cam_true.K @ cam
+    u, v = np.rint(pix[0] / pix[2]).astype(int), np.rint(pix[1] / pix[2]).astype(int)
+    height, width = d_true.shape
+    inside = (cam[2] > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    ref = d_true[v[inside], u[inside]]
+    ok = ref > 0
+    rel = np.abs(cam[2][inside][ok] - ref[ok]) / ref[ok]
+    return {
+        "view": view,
+        "pixels": int(len(rel)),
+        "median_rel": float(np.median(rel)),
+        "within_1pct": float(np.mean(rel < 0.01)),
+        "within_5pct": float(np.mean(rel < 0.05)),
+    }
+
+
+def depth(work: Path, lines: list[str], record: dict) -> None:
+    sfm_scene = work / "fountain800"
+    truth = {im.name: im.cam_T_world for im in read_strecha(FOUNTAIN)}
+    summary = json.loads((sfm_scene / "import.json").read_text())
+    names = [v["name"] for v in summary["views"]]
+    sfm = np.stack([read_cam(sfm_scene / "cams" / f"{k:08d}_cam.txt").cam_T_world for k in range(len(names))])
+    sim = pose_errors(sfm, np.stack([truth[n] for n in names])).similarity
+    true_scene = work / "fountain_true"
+    import_strecha(FOUNTAIN, true_scene, ImportOptions(max_dim=800), depth_range=(4.0, 15.0))
+    views = (0, 5, 10)
+    params = ReconstructParams(num_depth=128, max_dim=192, views=views, num_src=4, device="cpu")
+    timings = {}
+    for tag, scene in (("sfm", sfm_scene), ("true", true_scene)):
+        start = time.perf_counter()
+        reconstruct_depths(scene, work / f"depth_{tag}", params)
+        timings[tag] = time.perf_counter() - start
+    rows = [depth_agreement(work / "depth_sfm", work / "depth_true", v, sim) for v in views]
+    record["depth"] = {"views": rows, "seconds": timings}
+    lines += [
+        "## 4. NR2-Net depth maps from SfM cameras vs from the true cameras (fountain, 192x128, 128 planes)",
+        "",
+        "Each pixel of the SfM-camera depth map is carried into the true camera by the similarity of part 1 "
+        "(800 px, principal point refined) and compared with the true-camera depth map there.",
+        "",
+        "| view | pixels compared | median relative difference | within 1 % | within 5 % |",
+        "|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['view']} | {r['pixels']} | {100 * r['median_rel']:.2f} % | {100 * r['within_1pct']:.1f} % | "
+            f"{100 * r['within_5pct']:.1f} % |"
+        )
+    lines += [
+        "",
+        f"Depth stage: {timings['sfm']:.0f} s (SfM scene) and {timings['true']:.0f} s (true scene) "
+        "for 3 views on the CPU.",
+        "",
+    ]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "sfm_benchmark.md")
-    parser.add_argument("--parts", default="accuracy,growth,temple")
+    parser.add_argument("--parts", default="accuracy,depth,growth,temple")
     args = parser.parse_args()
     import pycolmap
 
@@ -194,6 +275,8 @@ def main() -> None:
             parts = args.parts.split(",")
             if "accuracy" in parts:
                 accuracy(work, lines, record)
+            if "depth" in parts and "accuracy" in parts:
+                depth(work, lines, record)
             if "growth" in parts:
                 growth(work, lines, record)
             if "temple" in parts and TEMPLE.is_dir():

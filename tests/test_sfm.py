@@ -68,17 +68,25 @@ def synthetic(tmp_path_factory) -> dict:
         write_jpeg_with_focal(image, photos / f"shot_{k:02d}.jpg", focal)
     events = []
     summary, result = import_images(photos, root / "scene", sfm=SfmOptions(max_dim=640), progress=events.append)
-    return {"root": root, "truth": truth, "photos": photos, "scene": root / "scene", "summary": summary,
-            "result": result, "events": events, "focal": focal}
+    return {
+        "root": root,
+        "truth": truth,
+        "photos": photos,
+        "scene": root / "scene",
+        "summary": summary,
+        "result": result,
+        "events": events,
+        "focal": focal,
+    }
 
 
 def _true_and_recovered(synthetic: dict) -> tuple[np.ndarray, np.ndarray]:
     summary = synthetic["summary"]
     # photo shot_k.jpg is synthetic view k; the import numbers views in name order too
-    true = np.stack([read_cam(synthetic["truth"] / "cams" / f"{int(v.name[5:7]):08d}_cam.txt").cam_T_world
-                     for v in summary.views])
-    sfm = np.stack([read_cam(synthetic["scene"] / "cams" / f"{v.id:08d}_cam.txt").cam_T_world
-                    for v in summary.views])
+    true = np.stack(
+        [read_cam(synthetic["truth"] / "cams" / f"{int(v.name[5:7]):08d}_cam.txt").cam_T_world for v in summary.views]
+    )
+    sfm = np.stack([read_cam(synthetic["scene"] / "cams" / f"{v.id:08d}_cam.txt").cam_T_world for v in summary.views])
     return sfm, true
 
 
@@ -121,8 +129,11 @@ def test_imported_scene_is_valid_with_ranges_pairs_and_a_rereadable_sparse_model
     again = import_colmap(scene_dir, tmp_path / "again")  # sparse/ + images/ of the scene itself
     for a, b in zip(again.views, summary.views, strict=True):
         assert a.name == Path(b.image).name
-        np.testing.assert_allclose(read_cam(tmp_path / "again" / "cams" / f"{a.id:08d}_cam.txt").cam_T_world,
-                                   read_cam(scene_dir / "cams" / f"{b.id:08d}_cam.txt").cam_T_world, atol=1e-6)
+        np.testing.assert_allclose(
+            read_cam(tmp_path / "again" / "cams" / f"{a.id:08d}_cam.txt").cam_T_world,
+            read_cam(scene_dir / "cams" / f"{b.id:08d}_cam.txt").cam_T_world,
+            atol=1e-6,
+        )
     assert (scene_dir / SPARSE_DIR / "points3D.bin").is_file()
 
 
@@ -154,11 +165,27 @@ def test_cli_import_images_on_a_plain_folder(synthetic, tmp_path):
         shutil.copy(path, photos / path.name)
     out = tmp_path / "scene"
     runner = CliRunner()
-    res = runner.invoke(build_app(), ["import", "images", str(photos), "--out", str(out), "--max-dim", "640",
-                                      "--matcher", "sequential", "--overlap", "3", "--json",
-                                      "--montage", str(tmp_path / "m.png")])
+    res = runner.invoke(
+        build_app(),
+        [
+            "import",
+            "images",
+            str(photos),
+            "--out",
+            str(out),
+            "--max-dim",
+            "640",
+            "--matcher",
+            "sequential",
+            "--overlap",
+            "3",
+            "--json",
+            "--montage",
+            str(tmp_path / "m.png"),
+        ],
+    )
     assert res.exit_code == 0, res.output
-    data = json.loads(res.stdout[res.stdout.index("{"):])
+    data = json.loads(res.stdout[res.stdout.index("{") :])
     assert data["source_format"] == "images" and len(data["views"]) == 5
     assert (tmp_path / "m.png").is_file()
 
@@ -166,7 +193,9 @@ def test_cli_import_images_on_a_plain_folder(synthetic, tmp_path):
 def test_cli_import_images_error_exit_code(tmp_path, monkeypatch, capsys):
     from nr2_cli import app as app_module
 
-    monkeypatch.setattr("sys.argv", ["nr2", "import", "images", str(tmp_path / "nothing"), "--out", str(tmp_path / "x")])
+    monkeypatch.setattr(
+        "sys.argv", ["nr2", "import", "images", str(tmp_path / "nothing"), "--out", str(tmp_path / "x")]
+    )
     with pytest.raises(SystemExit) as exit_info:
         app_module.main()
     assert exit_info.value.code == EXIT_SCENE
@@ -248,15 +277,22 @@ def _result(parts: list[list[str]], photos: list[PhotoStatus]) -> SfmResult:
 
 def test_diagnosis_warns_about_unregistered_and_split_and_fails_under_three():
     photos = [PhotoStatus(f"p{k}.jpg", 500, 3, 0) for k in range(4)]
-    photos += [PhotoStatus("dark.jpg", 0, 0, None), PhotoStatus("other.jpg", 400, 0, None),
-               PhotoStatus("weak.jpg", 400, 1, None), PhotoStatus("q0.jpg", 300, 2, 1), PhotoStatus("q1.jpg", 300, 2, 1)]
+    photos += [
+        PhotoStatus("dark.jpg", 0, 0, None),
+        PhotoStatus("other.jpg", 400, 0, None),
+        PhotoStatus("weak.jpg", 400, 1, None),
+        PhotoStatus("q0.jpg", 300, 2, 1),
+        PhotoStatus("q1.jpg", 300, 2, 1),
+    ]
     result = _result([[f"p{k}.jpg" for k in range(4)], ["q0.jpg", "q1.jpg"]], photos)
     split, missing = diagnose(result, SfmOptions())
     assert "split into 2 separate models" in split and "q0.jpg, q1.jpg" in split
     assert "3 of 9 photos did not register" in missing
     assert "dark.jpg: no features" in missing and "other.jpg: 400 features but no verified match" in missing
     assert "weak.jpg: matched 1 other photo(s)" in missing
-    few = _result([["p0.jpg", "p1.jpg"]], [PhotoStatus("p0.jpg", 9, 1, 0), PhotoStatus("p1.jpg", 9, 1, 0),
-                                           PhotoStatus("x.jpg", 9, 0, None)])
+    few = _result(
+        [["p0.jpg", "p1.jpg"]],
+        [PhotoStatus("p0.jpg", 9, 1, 0), PhotoStatus("p1.jpg", 9, 1, 0), PhotoStatus("x.jpg", 9, 0, None)],
+    )
     with pytest.raises(SfmError, match="largest model holds only 2 .*x.jpg: 9 features"):
         diagnose(few, SfmOptions())

@@ -299,6 +299,8 @@ class _JobRun:
         if stage is None:
             return
         message = event.message or None
+        if stage == JobStage.prepare and self._stage is not None and self._stage[0] == JobStage.sfm:
+            return  # the engine loading the scene SfM just wrote: the job stays in sfm until depth starts
         if stage != JobStage.depth:
             self._enter(stage, message=message)
             return

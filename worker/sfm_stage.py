@@ -32,16 +32,21 @@ SFM_DONE = SFM_PREFIX + "sfm.json"
 
 def is_photo_scene(scene_dir: Path) -> bool:
     """True for an uploaded scene of photos only: an ``images/`` folder, no ``cams/`` and no ``pair.txt``."""
-    return (scene_dir / IMAGE_DIR).is_dir() and not (scene_dir / CAM_DIR).exists() and not (
-        scene_dir / PAIR_FILE
-    ).exists()
+    return (
+        (scene_dir / IMAGE_DIR).is_dir() and not (scene_dir / CAM_DIR).exists() and not (scene_dir / PAIR_FILE).exists()
+    )
 
 
 def sfm_options(params: JobParams, threads: int | None) -> Any:
     """The :class:`mvs.sfm.options.SfmOptions` of a job."""
     from mvs.sfm.options import SfmOptions
 
-    return SfmOptions(max_dim=params.sfm_max_dim, matcher=params.sfm_matcher, num_threads=threads or -1)
+    return SfmOptions(
+        max_dim=params.sfm_max_dim,
+        matcher=params.sfm_matcher,
+        refine_principal_point=params.sfm_refine_principal_point,
+        num_threads=threads or -1,
+    )
 
 
 class SfmReporter:

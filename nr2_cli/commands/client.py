@@ -261,7 +261,11 @@ def _print_download(data: dict) -> None:
 
 
 def submit_cmd(
-    scene: Path = typer.Argument(..., help="Scene folder (images/, cams/, pair.txt) or a zip/tar archive of one."),
+    scene: Path = typer.Argument(
+        ...,
+        help="Scene folder (images/, cams/, pair.txt), a zip/tar archive of one, or a folder of JPEG/PNG photos "
+        "without cameras (the server recovers them by structure from motion).",
+    ),
     param: list[str] | None = typer.Option(
         None, "--param", "-p", help="Job parameter KEY=VALUE, repeatable (e.g. num_depth=128, views=[0,1,2])."
     ),

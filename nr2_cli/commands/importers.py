@@ -196,6 +196,11 @@ def images_cmd(
         "--camera-mode",
         help="single (one camera for all), per-image, or auto (single when sizes and EXIF agree).",
     ),
+    refine_principal_point: bool = typer.Option(
+        False,
+        "--refine-principal-point",
+        help="Let bundle adjustment move the principal point (for many well-spread photos from one camera).",
+    ),
     num_src: int = NUM_SRC,
     margin: float | None = MARGIN,
     num_depth: int = NUM_DEPTH,
@@ -211,7 +216,12 @@ def images_cmd(
     in SCENE/sfm.json. EXIF focal lengths are the starting values when the photos have them.
     """
     sfm = SfmOptions(
-        max_dim=max_dim, matcher=matcher, overlap=overlap, camera_model=camera_model, camera_mode=camera_mode
+        max_dim=max_dim,
+        matcher=matcher,
+        overlap=overlap,
+        camera_model=camera_model,
+        camera_mode=camera_mode,
+        refine_principal_point=refine_principal_point,
     )
 
     def progress(event: SfmProgress) -> None:

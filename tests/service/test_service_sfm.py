@@ -54,7 +54,7 @@ def test_photos_only_job_runs_sfm_then_depth_and_fusion(tmp_path: Path, tiny_che
     settings = make_settings(tmp_path, checkpoint=tiny_checkpoint)
     with TestClient(create_app(settings, maintenance=False), client=LOCAL_CLIENT) as client:
         created = upload(client, photos_zip, PARAMS)
-        assert created.status_code == 201, created.text
+        assert created.status_code == 202, created.text
         assert created.json()["input"]["views"] == VIEWS
         job, stages = _finish(client, created.json()["id"], timeout=300)
         assert job["status"] == "succeeded", job["error"]
@@ -68,7 +68,7 @@ def test_photos_only_job_runs_sfm_then_depth_and_fusion(tmp_path: Path, tiny_che
         seen = [s for k, s in enumerate(stages) if k == 0 or s != stages[k - 1]]
         assert [order.index(s) for s in seen] == sorted(order.index(s) for s in seen)
 
-        log = [line["message"] for line in client.get(f"/jobs/{job['id']}/logs").json()["lines"]]
+        log = [line["message"] for line in client.get(f"/jobs/{job['id']}/log").json()["lines"]]
         text = "\n".join(log)
         assert "structure from motion on 6 photos" in text
         assert f"features: {VIEWS} of {VIEWS} photos" in text
@@ -97,7 +97,7 @@ def test_unregistrable_photos_fail_with_the_reason(tmp_path: Path, tiny_checkpoi
     settings = make_settings(tmp_path, checkpoint=tiny_checkpoint)
     with TestClient(create_app(settings, maintenance=False), client=LOCAL_CLIENT) as client:
         created = upload(client, zip_bytes(files), PARAMS)
-        assert created.status_code == 201, created.text
+        assert created.status_code == 202, created.text
         job, stages = _finish(client, created.json()["id"], timeout=120)
     assert job["status"] == "failed" and "sfm" in stages
     assert job["error"].startswith("SfmError: structure from motion registered fewer than 3 of 4 photos")
