@@ -256,6 +256,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "sfm_benchmark.md")
     parser.add_argument("--parts", default="accuracy,depth,growth,temple")
+    parser.add_argument("--note", default="", help="A line about the conditions (e.g. other load on the machine).")
     args = parser.parse_args()
     import pycolmap
 
@@ -266,26 +267,33 @@ def main() -> None:
         f"{os.cpu_count()} CPU cores, pycolmap {pycolmap.__version__}, CPU SIFT, Python {platform.python_version()}.",
         "",
     ]
-    record: dict = {"cpu_count": os.cpu_count(), "pycolmap": pycolmap.__version__}
+    if args.note:
+        lines += [args.note, ""]
+    record: dict = {"cpu_count": os.cpu_count(), "pycolmap": pycolmap.__version__, "note": args.note}
+
+    def save() -> None:  # after every part, so a run cut short keeps what it measured
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text("\n".join(lines) + "\n")
+        args.out.with_suffix(".json").write_text(json.dumps(record, indent=2) + "\n")
+
     work = Path(tempfile.mkdtemp(prefix="nr2-sfm-bench-"))
     try:
         if not FOUNTAIN.is_dir():
             lines.append(f"{FOUNTAIN} is absent: nothing measured.")
-        else:
-            parts = args.parts.split(",")
-            if "accuracy" in parts:
-                accuracy(work, lines, record)
-            if "depth" in parts and "accuracy" in parts:
-                depth(work, lines, record)
-            if "growth" in parts:
-                growth(work, lines, record)
-            if "temple" in parts and TEMPLE.is_dir():
-                temple(work, lines, record)
+        parts = args.parts.split(",") if FOUNTAIN.is_dir() else []
+        steps = [
+            ("accuracy", accuracy),
+            ("depth", depth if "accuracy" in parts else None),
+            ("growth", growth),
+            ("temple", temple if TEMPLE.is_dir() else None),
+        ]
+        for name, part in steps:
+            if name in parts and part is not None:
+                part(work, lines, record)
+                save()
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines) + "\n")
-    args.out.with_suffix(".json").write_text(json.dumps(record, indent=2) + "\n")
+    save()
     print("\n".join(lines))
 
 

@@ -36,7 +36,7 @@ def _errors(summary, scene: Path, truth: dict[str, np.ndarray]):
 @pytest.mark.slow
 @pytest.mark.skipif(not FOUNTAIN.is_dir(), reason="shared data absent")
 def test_fountain_from_images_alone_matches_the_laser_registered_cameras(tmp_path: Path) -> None:
-    options = SfmOptions(max_dim=800, refine_principal_point=True)
+    options = SfmOptions(max_dim=1600, refine_principal_point=True)  # median 0.05 deg in the benchmark
     summary, result = import_images(FOUNTAIN / "images", tmp_path / "scene", sfm=options)
     assert len(result.registered) == 11 and result.warnings == []
     errors = _errors(summary, tmp_path / "scene", {im.name: im.cam_T_world for im in read_strecha(FOUNTAIN)})
