@@ -23,7 +23,7 @@ from rich.progress import (
     TransferSpeedColumn,
 )
 
-from api_schemas.jobs import Job, JobParams, JobStatus, LogLine
+from api_schemas.jobs import Job, JobParams, JobStage, JobStatus, LogLine
 from api_schemas.metrics import ReconstructionMetrics
 from nr2_cli.errors import register_errors
 from nr2_cli.output import emit_json, info, result, stderr
@@ -132,7 +132,9 @@ def job_line(job: Job) -> str:
     parts = [f"job {job.id}: {job.status}"]
     if not job.status.terminal or job.status == JobStatus.failed:
         parts.append(f"stage {job.stage}")
-    if job.views_total:
+    if job.sfm is not None and job.stage == JobStage.sfm:
+        parts.append(f"sfm {job.sfm.step}: {job.sfm.registered}/{job.sfm.photos} photos registered")
+    elif job.views_total:
         parts.append(f"views {job.views_done}/{job.views_total}")
     parts.append(f"{job.percent:.0f} %")
     if job.status == JobStatus.running:
@@ -198,6 +200,8 @@ def _wait(client: Nr2Client, job_id: str, poll: float, timeout: float | None, qu
                 for line in lines:
                     say(f"{line.time:%H:%M:%S} {line.level:<7} {line.message}")
             views = f"views {job.views_done}/{job.views_total}" if job.views_total else ""
+            if job.sfm is not None and job.stage == JobStage.sfm:
+                views = f"photos {job.sfm.registered}/{job.sfm.photos}"
             bar.update(task, completed=job.percent, stage=str(job.stage), views=views, eta=_eta(job.eta_seconds))
 
         return wait_for_job(

@@ -4,13 +4,16 @@ server's structure-from-motion stage; what is not a photo stays behind."""
 from __future__ import annotations
 
 import json
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 from typer.testing import CliRunner
 
+from api_schemas.jobs import Job, JobParams, JobStage, JobStatus, SfmStatus
 from nr2_cli.app import build_app
+from nr2_cli.commands.client import job_line
 from nr2_cli.errors import EXIT_SCENE, classify
 
 
@@ -46,3 +49,14 @@ def test_submit_photos_refuses_views_and_too_few(live_server, state_dir: Path, t
     res = runner.invoke(build_app(), ["submit", str(few), "--server", live_server.url])
     assert classify(res.exception) == (EXIT_SCENE, "structure from motion failed")
     assert "found 2 JPEG/PNG photo(s)" in str(res.exception)
+
+
+def test_job_line_shows_sfm_progress_while_in_the_sfm_stage() -> None:
+    now = datetime.now(UTC)
+    job = Job(
+        id="abc", status=JobStatus.running, stage=JobStage.sfm, params=JobParams(), views_total=5, percent=8.0,
+        sfm=SfmStatus(step="mapping", photos=5, features_done=5, registered=3), created_at=now, updated_at=now,
+    )  # fmt: skip
+    assert "sfm mapping: 3/5 photos registered" in job_line(job) and "views" not in job_line(job)
+    later = job.model_copy(update={"stage": JobStage.depth, "views_done": 2})
+    assert "views 2/5" in job_line(later)
