@@ -188,6 +188,7 @@ def depth_agreement(sfm_dir: Path, true_dir: Path, view: int, sim) -> dict:
     """Carry every pixel of the SfM depth map into the true camera and compare depths there."""
     d_sfm = read_pfm(sfm_dir / "depths" / f"{view:08d}.pfm").astype(np.float64)
     d_true = read_pfm(true_dir / "depths" / f"{view:08d}.pfm").astype(np.float64)
+    confidence = read_pfm(sfm_dir / "confidence" / f"{view:08d}.pfm")
     cam_sfm = read_cam(sfm_dir / "cams" / f"{view:08d}_cam.txt")
     cam_true = read_cam(true_dir / "cams" / f"{view:08d}_cam.txt")
     rows, cols = np.nonzero(d_sfm > 0)
@@ -203,12 +204,16 @@ def depth_agreement(sfm_dir: Path, true_dir: Path, view: int, sim) -> dict:
     ref = d_true[v[inside], u[inside]]
     ok = ref > 0
     rel = np.abs(cam[2][inside][ok] - ref[ok]) / ref[ok]
+    confident = confidence[rows, cols][inside][ok] > 0.5
     return {
         "view": view,
         "pixels": int(len(rel)),
         "median_rel": float(np.median(rel)),
         "within_1pct": float(np.mean(rel < 0.01)),
         "within_5pct": float(np.mean(rel < 0.05)),
+        "confident_share": float(np.mean(confident)),
+        "confident_median_rel": float(np.median(rel[confident])) if confident.any() else None,
+        "confident_within_5pct": float(np.mean(rel[confident] < 0.05)) if confident.any() else None,
     }
 
 
@@ -236,13 +241,20 @@ def depth(work: Path, lines: list[str], record: dict) -> None:
         "Each pixel of the SfM-camera depth map is carried into the true camera by the similarity of part 1 "
         "(800 px, principal point refined) and compared with the true-camera depth map there.",
         "",
-        "| view | pixels compared | median relative difference | within 1 % | within 5 % |",
-        "|---:|---:|---:|---:|---:|",
+        "| view | pixels compared | median relative difference | within 1 % | within 5 % "
+        "| confidence > 0.5: share, median difference, within 5 % |",
+        "|---:|---:|---:|---:|---:|---|",
     ]
     for r in rows:
+        confident = (
+            f"{100 * r['confident_share']:.1f} %, {100 * r['confident_median_rel']:.2f} %, "
+            f"{100 * r['confident_within_5pct']:.1f} %"
+            if r["confident_median_rel"] is not None
+            else "none"
+        )
         lines.append(
             f"| {r['view']} | {r['pixels']} | {100 * r['median_rel']:.2f} % | {100 * r['within_1pct']:.1f} % | "
-            f"{100 * r['within_5pct']:.1f} % |"
+            f"{100 * r['within_5pct']:.1f} % | {confident} |"
         )
     lines += [
         "",
