@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import json
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +17,11 @@ from fastapi.testclient import TestClient
 from PIL import Image
 from svc_helpers import LOCAL_CLIENT, make_settings, upload, wait_until, zip_bytes
 
+from api_schemas.jobs import JobStatus
 from mvs.synth import generate_scene
 from service.api.app import create_app
+from service.store.jobstore import ClaimOutcome
+from worker.pipeline import run_job
 
 pytest.importorskip("pycolmap")
 
@@ -116,3 +120,32 @@ def test_photo_scene_refused_at_submit_when_it_cannot_work(client: TestClient) -
     assert response.status_code == 422 and "view ids are given after structure from motion" in response.text
     response = upload(client, zip_bytes(three | {"gt_points.ply": b"ply\n"}), {})
     assert response.status_code == 422 and "may hold only photos in images/" in response.json()["detail"]
+
+
+class _StopOnceSfmIsStored(threading.Event):
+    """The worker's shutdown signal, raised as soon as the job's SfM scene is stored: the process is
+    told to stop during the depth stage, after structure from motion."""
+
+    def __init__(self, store, job_id: str) -> None:
+        super().__init__()
+        self.store, self.job_id = store, job_id
+
+    def is_set(self) -> bool:
+        return super().is_set() or any(a.name == "sfm/sfm.json" for a in self.store.artifacts(self.job_id))
+
+
+def test_a_resumed_photos_job_restores_its_cameras_instead_of_running_sfm_again(
+    client: TestClient, services, worker_ctx, photos_zip
+) -> None:
+    job_id = upload(client, photos_zip, PARAMS).json()["id"]
+    assert run_job(job_id, worker_ctx, _StopOnceSfmIsStored(services.store, job_id)) == ClaimOutcome.busy
+    assert services.store.get(job_id).status == JobStatus.queued
+    cams_key = services.store.artifact(job_id, "sfm/cams/00000000_cam.txt").key
+    cameras = services.storage.get_bytes(cams_key)
+    assert run_job(job_id, worker_ctx, threading.Event()) == JobStatus.succeeded
+    log = [row.message for row in services.store.logs(job_id, 0, 1000)]
+    assert sum("structure from motion on 6 photos" in line for line in log) == 1
+    assert any("restoring the cameras an earlier attempt made" in line for line in log)
+    assert services.storage.get_bytes(cams_key) == cameras
+    job = client.get(f"/jobs/{job_id}").json()
+    assert job["status"] == "succeeded" and job["views_done"] == VIEWS and job["sfm"]["registered"] == VIEWS
