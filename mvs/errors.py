@@ -25,3 +25,7 @@ class CheckpointError(MVSError):
 
 class ShapeError(MVSError, ValueError):
     """A tensor or array does not have the documented shape."""
+
+
+class SfmError(SceneError):
+    """Structure from motion found no usable cameras for the photos (the message names the photos to add or drop)."""

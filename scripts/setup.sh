@@ -14,7 +14,7 @@ PY=${PYTHON:-python3}
 .venv/bin/pip install -q --upgrade pip
 # Pinned torch first: the CPU build; any other request pulls a multi-GB CUDA build.
 .venv/bin/pip install -q torch==2.13.0
-.venv/bin/pip install -q -e '.[dev]'
+.venv/bin/pip install -q -e '.[dev,sfm]'
 
 # The web dashboard: front-end packages from the npm registry (service/web/package-lock.json) and a Vite
 # build into service/dashboard/, which the API serves at /. Without Node.js the API still runs; / says

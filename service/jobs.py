@@ -32,6 +32,7 @@ from api_schemas.jobs import (
     JobTimings,
     LogLine,
     LogPage,
+    SfmStatus,
     UploadedFile,
 )
 from service.context import Services
@@ -84,6 +85,7 @@ def job_view(row: JobRow, fusion_seconds_per_view: float | None = None, now: dat
         attempts=row.attempts,
         input=JobInput(files=row.input_files, bytes=row.input_bytes, views=row.input_views),
         timings=timings,
+        sfm=SfmStatus.model_validate(row.timings["sfm"]) if (row.timings or {}).get("sfm") else None,
         created_at=row.created_at,
         updated_at=row.updated_at,
         committed_at=row.committed_at,
@@ -296,7 +298,8 @@ def validate_scene(scene_dir: Path, entries: list[FileEntry], params: JobParams,
     """Check every file of the scene, then load it with the engine's loader; returns (views to
     reconstruct, views in the scene).
 
-    Order: the view count, files for views the scene lacks, image sizes from their headers (before
+    A scene of photos only (no ``cams/``, no ``pair.txt``) goes to :func:`validate_photos` after the
+    view count and the image headers. Otherwise, in order: the view count, files for views the scene lacks, image sizes from their headers (before
     anything is decoded), ground-truth PFM headers, the engine's loader (cameras, pairs, full
     decode of the images), each camera against its image's size.
 
@@ -311,6 +314,9 @@ def validate_scene(scene_dir: Path, entries: list[FileEntry], params: JobParams,
     images = sum(1 for e in entries if e.path.startswith("images/"))
     if images > settings.max_views:
         raise InvalidUpload(f"the scene has {images} images, more than the limit of {settings.max_views} views per job")
+    if not any(e.path.startswith("cams/") or e.path == "pair.txt" for e in entries):
+        check_image_headers(scene_dir, entries, settings.max_image_pixels)
+        return validate_photos(scene_dir, entries, params)
     check_view_files(entries)
     check_image_headers(scene_dir, entries, settings.max_image_pixels)
     check_gt_depths(scene_dir, entries, settings.max_image_pixels)
@@ -321,6 +327,33 @@ def validate_scene(scene_dir: Path, entries: list[FileEntry], params: JobParams,
         raise InvalidScene(message) from None
     check_cameras_fit_images(scene)
     return len(scene.views), images
+
+
+def validate_photos(scene_dir: Path, entries: list[FileEntry], params: JobParams) -> tuple[int, int]:
+    """Check a scene of photos without cameras (the worker runs structure from motion first).
+
+    Raises:
+        InvalidRequest: ``views`` given (view ids exist only after structure from motion).
+        InvalidScene: files other than photos, fewer than 3 photos, unreadable or badly named photos.
+    """
+    from mvs.errors import MVSError
+    from mvs.sfm.photos import list_photos
+
+    others = sorted(e.path for e in entries if not e.path.startswith("images/"))
+    if others:
+        raise InvalidScene(
+            f"a scene without cameras (no cams/ or pair.txt) may hold only photos in images/; found "
+            f"{', '.join(others[:5])}: add the cameras and pair.txt, or remove these files"
+        )
+    if params.views is not None:
+        raise InvalidRequest(
+            "params.views cannot be used with photos without cameras: view ids are given after structure from motion"
+        )
+    try:
+        photos = list_photos(scene_dir / "images")
+    except MVSError as exc:
+        raise InvalidScene(str(exc).replace(f"{scene_dir}/", "").replace(str(scene_dir), "the scene")) from None
+    return len(photos), len(photos)
 
 
 def enqueue(services: Services, job_id: str) -> bool:
