@@ -299,9 +299,9 @@ def validate_scene(scene_dir: Path, entries: list[FileEntry], params: JobParams,
     reconstruct, views in the scene).
 
     A scene of photos only (no ``cams/``, no ``pair.txt``) goes to :func:`validate_photos` after the
-    view count and the image headers. Otherwise, in order: the view count, files for views the scene lacks, image sizes from their headers (before
-    anything is decoded), ground-truth PFM headers, the engine's loader (cameras, pairs, full
-    decode of the images), each camera against its image's size.
+    view count and the image headers. Otherwise, in order: the view count, files for views the scene
+    lacks, image sizes from their headers (before anything is decoded), ground-truth PFM headers, the
+    engine's loader (cameras, pairs, full decode of the images), each camera against its image's size.
 
     Raises:
         InvalidUpload: more views than allowed.
