@@ -21,11 +21,13 @@ from mvs.errors import ConfigError
 from mvs.geometry import inverse_depth_hypotheses, relative_projection
 from mvs.io.cams import Camera
 from mvs.model.config import SWEEPS
+from mvs.model.fast_sweep import FastSweep, Sections
 from mvs.model.features import standardize_images
 from mvs.model.nr2net import NR2Net
 
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 CONFIDENCES = ("max", "mass")
+ENGINES = ("fast", "reference")
 
 
 class OnlineWTA:
@@ -204,6 +206,9 @@ class InferenceOptions:
         confidence: "max" (the paper's: probability of the winning plane) or "mass" (probability mass of
             the winner and its ``confidence_radius`` neighbours on each side, as MVSNet).
         confidence_radius: neighbours on each side counted by ``confidence="mass"``.
+        engine: "fast" (:class:`mvs.model.fast_sweep.FastSweep`, the default) or "reference"
+            (:meth:`NR2Net.sweep`, the training path); the same maths, equal within float rounding.
+        channels_last: NHWC memory format in the fast engine (faster on CPUs; same maths).
     """
 
     num_depth: int = 256
@@ -214,6 +219,8 @@ class InferenceOptions:
     refine_radius: int = 1
     confidence: str = "max"
     confidence_radius: int = 2
+    engine: str = "fast"
+    channels_last: bool = True
 
     def __post_init__(self) -> None:
         if self.num_depth < 2:
@@ -230,6 +237,8 @@ class InferenceOptions:
             raise ConfigError(f"confidence_radius must be >= 0, got {self.confidence_radius}")
         if self.refine_radius < 0:
             raise ConfigError(f"refine_radius must be >= 0, got {self.refine_radius}")
+        if self.engine not in ENGINES:
+            raise ConfigError(f"engine must be one of {ENGINES}, got {self.engine!r}")
 
 
 @dataclass
@@ -259,6 +268,7 @@ class DepthEstimator:
         self.precision = resolve_precision(self.options.precision, self.device)
         self.model = model.to(self.device).eval()
         self.sweep = self.options.sweep if self.options.sweep is not None else model.cfg.sweep
+        self._fast = FastSweep(self.model, self.options.channels_last) if self.options.engine == "fast" else None
         self._images: dict[int, np.ndarray] = {}
         self._cameras: dict[int, Camera] = {}
         self._features: dict[int, torch.Tensor] = {}
@@ -311,25 +321,84 @@ class DepthEstimator:
 
     def estimate(self, ref_id: int, src_ids: Sequence[int]) -> DepthResult:
         """Depth and confidence of one reference view from the given source views."""
-        if not src_ids:
-            raise ConfigError(f"view {ref_id}: at least one source view is needed")
-        start = time.perf_counter()
-        src_ids = list(src_ids)[: self.options.num_src]
+        return self.estimate_many([ref_id], [src_ids])[0]
+
+    def estimate_many(
+        self, ref_ids: Sequence[int], src_ids: Sequence[Sequence[int]], sections: Sections | None = None
+    ) -> list[DepthResult]:
+        """Depth and confidence of several reference views, swept together as one batch.
+
+        With the fast engine the references go through one sweep when they have the same size and the
+        same number of sources (else one after the other); the result of each is the one
+        :meth:`estimate` gives it alone, within float rounding. ``seconds`` of each is the batch's wall
+        time divided by its size. ``sections`` is a profiling hook (see :data:`mvs.model.fast_sweep.Sections`).
+        """
+        if len(ref_ids) != len(src_ids):
+            raise ConfigError(f"{len(ref_ids)} reference views but {len(src_ids)} source lists")
+        lists = []
+        for ref_id, srcs in zip(ref_ids, src_ids, strict=True):
+            if not srcs:
+                raise ConfigError(f"view {ref_id}: at least one source view is needed")
+            lists.append(list(srcs)[: self.options.num_src])
+        if not ref_ids:
+            return []
+        # One batch needs one reference size, one number of sources and one source size.
+        layout = {(self._images[r].shape, len(srcs)) for r, srcs in zip(ref_ids, lists, strict=True)}
+        src_shapes = {self._images[v].shape for srcs in lists for v in srcs}
+        if self._fast is None or len(layout) > 1 or len(src_shapes) > 1:
+            if self._fast is not None and len(src_shapes) == 1:
+                return [self.estimate_many([r], [s], sections)[0] for r, s in zip(ref_ids, lists, strict=True)]
+            return [self._estimate_reference(r, s) for r, s in zip(ref_ids, lists, strict=True)]
+        return self._estimate_fast(list(ref_ids), lists, sections)
+
+    def _wta(self) -> OnlineWTA:
         mass = self.options.confidence == "mass"
-        wta = OnlineWTA(self.options.refine_radius, self.options.confidence_radius if mass else None)
-        for _, logit in self.stream(ref_id, src_ids):
-            wta.update(logit)
+        return OnlineWTA(self.options.refine_radius, self.options.confidence_radius if mass else None)
+
+    def _finish(self, wta: OnlineWTA, depths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(depth (B, H, W), confidence (B, H, W)) from a fed winner-take-all and the (B, D) planes."""
         _, conf, _, refined = wta.result()
-        if mass:
+        if self.options.confidence == "mass":
             conf = wta.mass()
-        depth = index_to_depth(refined, self.hypotheses(ref_id))
+        depth = index_to_depth(refined, depths)
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
+        return depth, conf
+
+    def _estimate_reference(self, ref_id: int, src_ids: list[int]) -> DepthResult:
+        start = time.perf_counter()
+        wta = self._wta()
+        for _, logit in self.stream(ref_id, src_ids):
+            wta.update(logit)
+        depth, conf = self._finish(wta, self.hypotheses(ref_id))
         return DepthResult(
             depth=depth[0].cpu().numpy().astype(np.float32),
             confidence=conf[0].float().cpu().numpy().astype(np.float32),
             seconds=time.perf_counter() - start,
         )
+
+    def _estimate_fast(
+        self, ref_ids: list[int], src_ids: list[list[int]], sections: Sections | None
+    ) -> list[DepthResult]:
+        start = time.perf_counter()
+        depths = torch.cat([self.hypotheses(r) for r in ref_ids])  # (B, D)
+        transforms = torch.stack([
+            torch.stack([torch.from_numpy(relative_projection(self._cameras[s], self._cameras[r])).float()
+                         for s in srcs])
+            for r, srcs in zip(ref_ids, src_ids, strict=True)
+        ]).to(self.device)  # (B, N, 4, 4)
+        wta = self._wta()
+        kwargs = {} if sections is None else {"sections": sections}
+        with torch.inference_mode(), autocast(self.device, self.precision):
+            ref_feat = torch.cat([self.features(r) for r in ref_ids])
+            src_feat = torch.stack([torch.cat([self.features(s) for s in srcs]) for srcs in src_ids])
+            for _, logit in self._fast.sweep(ref_feat, src_feat, transforms, depths, **kwargs):
+                wta.update(logit)
+            depth, conf = self._finish(wta, depths)
+        seconds = (time.perf_counter() - start) / len(ref_ids)
+        depth = depth.cpu().numpy().astype(np.float32)
+        conf = conf.float().cpu().numpy().astype(np.float32)
+        return [DepthResult(depth=depth[b], confidence=conf[b], seconds=seconds) for b in range(len(ref_ids))]
 
 
 def select_sources(sources: Sequence[tuple[int, float]], available: Mapping[int, object], num_src: int) -> list[int]:

@@ -1,0 +1,412 @@
+"""The inference form of the depth sweep: the same network as :meth:`NR2Net.sweep`, arranged for speed.
+
+:meth:`NR2Net.sweep` is the reference (and the training path); :class:`FastSweep` computes the same
+logits without gradients, with these changes, none of which alters the maths:
+
+- several reference views go through one sweep as a batch (the recurrence is sequential over planes,
+  not over references);
+- all source views of a block are warped by one ``grid_sample`` call (sources folded into the batch),
+  and the view-weight network runs once over all sources and planes of the block;
+- tensors are channels-last (NHWC in memory), which the CPU convolution kernels prefer for the small
+  channel counts of the cells, and which makes the warped features of a block a (B N P, C, H, W) batch
+  without a copy;
+- the gate convolutions of each ConvLSTM cell over ``x`` and ``h`` are one convolution over ``[x, h]``
+  (the weights are concatenated once, at construction, from the stored parameters); the first cell's
+  input gates and attention-gate input are one convolution batched over the planes of a block;
+- the attention gate's block-state term ``W_a,B * B(t-1)`` is computed once per block instead of once
+  per plane (B(t-1) only changes at block ends);
+- the pointwise LSTM updates run in place on preallocated state buffers.
+
+The state_dict of the network is untouched: the fused weights are derived tensors, rebuilt by
+:meth:`FastSweep.refresh` (call it after loading new weights into the same model).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Iterator
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from mvs.check import check_shapes
+from mvs.geometry import normalise_uv, pixel_grid
+from mvs.model.convlstm import ConvLSTMCell
+from mvs.model.nr2net import NR2Net
+
+Sections = Callable[[str], contextlib.AbstractContextManager]
+"""A profiling hook: ``sections(name)`` is entered around each named stage of a plane or block."""
+
+SECTION_NAMES = (
+    "warping",
+    "cost map + view weights",
+    "cell 0 input gates (per block)",
+    "cell 0",
+    "cell 1",
+    "cell 2",
+    "cell 3",
+    "cell 4",
+    "U-Net glue (pool, upsample, head)",
+    "depth attention",
+)
+
+
+def _no_sections(name: str) -> contextlib.AbstractContextManager:
+    return contextlib.nullcontext()
+
+
+def _cl(x: torch.Tensor) -> torch.Tensor:
+    return x.contiguous(memory_format=torch.channels_last)
+
+
+class _FusedCell:
+    """One ConvLSTM cell with its ``[x, h]`` gate convolution as one weight (derived, not a parameter)."""
+
+    def __init__(self, cell: ConvLSTMCell) -> None:
+        self.cell = cell
+        self.hidden = cell.hidden
+        self.pad = cell.conv_x.padding
+        self.refresh()
+
+    def refresh(self) -> None:
+        cell = self.cell
+        with torch.no_grad():
+            self.w_xh = _cl(torch.cat([cell.conv_x.weight, cell.conv_h.weight], dim=1).detach().clone())
+            self.w_x = _cl(cell.conv_x.weight.detach().clone())
+            self.b_x = cell.conv_x.bias.detach().clone()
+            self.w_h = _cl(cell.conv_h.weight.detach().clone())
+            if cell.non_local:
+                self.w_in = _cl(torch.cat([cell.conv_x.weight, cell.conv_a_x.weight], dim=0).detach().clone())
+                self.b_in = torch.cat([cell.conv_x.bias, cell.conv_a_x.bias]).detach().clone()
+                self.w_ab = _cl(cell.conv_a_block.weight.detach().clone())
+            else:
+                self.w_in, self.b_in = self.w_x, self.b_x
+
+    def input_gates(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, C_in, H, W) -> (N, G, H, W): the state-independent gates (x part, biases, attention x part)."""
+        return F.conv2d(x, self.w_in, self.b_in, padding=self.pad)
+
+    def gates(self, x: torch.Tensor, h: torch.Tensor | None) -> torch.Tensor:
+        """(B, 4 hidden, H, W) pre-activations from the input and the previous hidden state (None = zero)."""
+        if h is None:
+            return F.conv2d(x, self.w_x, self.b_x, padding=self.pad)
+        return F.conv2d(torch.cat([x, h], dim=1), self.w_xh, self.b_x, padding=self.pad)
+
+
+class _CellState:
+    """(h, c) of one cell, updated in place plane after plane. c in float32 (like :class:`ConvLSTMCell`)."""
+
+    def __init__(self) -> None:
+        self.h: torch.Tensor | None = None
+        self.c: torch.Tensor | None = None
+
+    def update(self, gates: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
+        """Apply the LSTM update to the (B, 4 hd, H, W) pre-activations, in place; returns the new h.
+
+        ``extra`` is added to the cell state (the non-local term A(d) * B(t-1)).
+        """
+        hd = gates.shape[1] // 4
+        gates = gates.float()
+        gates[:, : 3 * hd].sigmoid_()
+        gates[:, 3 * hd :].tanh_()
+        i, f, o, g = gates[:, :hd], gates[:, hd : 2 * hd], gates[:, 2 * hd : 3 * hd], gates[:, 3 * hd :]
+        if self.c is None:
+            self.c = _cl(i * g)
+        else:
+            self.c.mul_(f).addcmul_(i, g)
+        if extra is not None:
+            self.c.add_(extra)
+        h = torch.tanh(self.c).mul_(o)
+        self.h = h
+        return h
+
+
+class FastSweep:
+    """Inference-only sweep of an :class:`NR2Net` (see the module docstring).
+
+    Args:
+        model: the network (in eval mode; its weights are read, never changed).
+        channels_last: NHWC memory format for the recurrent part (False: the default NCHW; same maths).
+    """
+
+    def __init__(self, model: NR2Net, channels_last: bool = True) -> None:
+        self.model = model
+        self.cfg = model.cfg
+        self.channels_last = channels_last
+        self.cells = [_FusedCell(c) for c in model.regularizer.cells]
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Rebuild the fused weights from the model's current parameters."""
+        for c in self.cells:
+            c.refresh()
+        att = self.model.attention
+        if att is not None:
+            # The gate convolution reads the raw maps flattened c-major ((c, s) -> c * S + s); here they
+            # are concatenated plane after plane (s * C + c), so its input channels are permuted to match.
+            w = att.gates.weight.detach()
+            C, S = att.raw_channels, att.samples
+            head = w[:, : C * S].reshape(w.shape[0], C, S, *w.shape[2:]).transpose(1, 2).reshape(w.shape[0], C * S,
+                                                                                                   *w.shape[2:])
+            self.att_gate_w = self._fmt(torch.cat([head, w[:, C * S :]], dim=1).clone())
+
+    def _fmt(self, x: torch.Tensor) -> torch.Tensor:
+        return _cl(x) if self.channels_last else x.contiguous()
+
+    def warp(self, src_feats: torch.Tensor, src_P_ref: torch.Tensor, depths: torch.Tensor, size: tuple[int, int]):
+        """All sources of all references warped to a block of planes in one sampling call.
+
+        Args:
+            src_feats: (B, N, C, Hs, Ws) source features.
+            src_P_ref: (B, N, 4, 4) reference -> source transforms.
+            depths: (B, P) the block's plane depths.
+            size: (H, W) of the references.
+
+        Returns:
+            (B N P, C, H, W) warped features (channels-last when enabled); zero outside the sources.
+        """
+        sizes = check_shapes([(src_feats, "B N C Hs Ws", "src_feats"), (src_P_ref, "B N 4 4", "src_P_ref"),
+                              (depths, "B P", "depths")])
+        B, N, C, P = sizes["B"], sizes["N"], sizes["C"], sizes["P"]
+        H, W = size
+        T = src_P_ref.float().reshape(B * N, 4, 4)
+        grid = pixel_grid(H, W, src_feats.device, T.dtype)  # (3, HW)
+        rot = T[:, :3, :3] @ grid  # (BN, 3, HW)
+        d = depths.float().repeat_interleave(N, dim=0).view(B * N, 1, P, 1)
+        xyz = rot.unsqueeze(2) * d + T[:, :3, 3].view(B * N, 3, 1, 1)  # (BN, 3, P, HW)
+        z = xyz[:, 2:3]
+        valid = z > 1e-6
+        uv = torch.where(valid, xyz[:, :2] / z.clamp(min=1e-6), torch.full_like(xyz[:, :2], -1e6))
+        uv = uv.permute(0, 2, 3, 1).reshape(B * N, P * H, W, 2)
+        grid_n = normalise_uv(uv, src_feats.shape[-2], src_feats.shape[-1])
+        flat = src_feats.float().reshape(B * N, C, *src_feats.shape[-2:])
+        warped = F.grid_sample(self._fmt(flat), grid_n, mode="bilinear", padding_mode="zeros", align_corners=True)
+        # (BN, C, P*H, W) -> (BNP, C, H, W): a view in channels-last (memory b, p, h, w, c).
+        if self.channels_last:
+            return warped.permute(0, 2, 3, 1).reshape(B * N * P, H, W, C).permute(0, 3, 1, 2)
+        return warped.view(B * N, C, P, H, W).transpose(1, 2).reshape(B * N * P, C, H, W)
+
+    def cost(self, ref_feat: torch.Tensor, warped: torch.Tensor, B: int, N: int) -> torch.Tensor:
+        """Negated view-weighted cost maps -C(d) of a block, (B P, C, H, W), from (B N P, C, H, W) warped features."""
+        P = warped.shape[0] // (B * N)
+        C, H, W = warped.shape[1:]
+        ref = ref_feat.float().unsqueeze(1)  # (B, 1, C, H, W)
+        sq = warped.view(B, N, P, C, H, W) if not self.channels_last else _as6(warped, B, N, P)
+        for n in range(N):  # in place, one source at a time: a broadcast over (N, P) is far slower
+            sq[:, n].sub_(ref).square_()
+        flat = sq.view(B * N * P, C, H, W) if not self.channels_last else _as4(sq)
+        weight = self._view_weight(flat)  # (BNP, 1, H, W)
+        weight = (weight.view(B, N, P, 1, H, W) if not self.channels_last else _as6(weight, B, N, P)).add_(1.0)
+        terms = sq.mul_(weight)
+        total = terms[:, 0].clone()
+        for n in range(1, N):
+            total.add_(terms[:, n])
+        total = total.div_(N).neg_()  # (B, P, C, H, W)
+        return total.view(B * P, C, H, W) if not self.channels_last else _as4(total)
+
+    def _view_weight(self, sq: torch.Tensor) -> torch.Tensor:
+        """:class:`ViewWeightNet` with its GroupNorms as :func:`group_norm_nhwc` in channels-last."""
+        vw = self.model.view_weight
+        gn = group_norm_nhwc if self.channels_last else _gn
+        x = torch.relu_(gn(vw.conv_in(sq), vw.norm_in))
+        y = torch.relu_(gn(vw.res1(x), vw.res_norm1))
+        x = torch.relu_(x.add_(gn(vw.res2(y), vw.res_norm2)))
+        return torch.sigmoid_(vw.conv_out(x))
+
+    def sweep(
+        self,
+        ref_feat: torch.Tensor,
+        src_feats: torch.Tensor,
+        src_P_ref: torch.Tensor,
+        depths: torch.Tensor,
+        sections: Sections = _no_sections,
+    ) -> Iterator[tuple[int, torch.Tensor]]:
+        """The logits of every plane, in sweep order, for a batch of reference views.
+
+        Args:
+            ref_feat: (B, C, H, W) reference features; H and W divisible by 4.
+            src_feats: (B, N, C, Hs, Ws) source features (N sources per reference).
+            src_P_ref: (B, N, 4, 4) reference -> source transforms.
+            depths: (B, D) plane depths in sweep order.
+            sections: optional profiling hook (see :data:`Sections`).
+
+        Yields:
+            (k, logit) with logit (B, H, W) float32, equal to :meth:`NR2Net.sweep`'s within rounding.
+        """
+        sizes = check_shapes([(ref_feat, "B C H W", "ref_feat"), (src_feats, "B N C Hs Ws", "src_feats"),
+                              (src_P_ref, "B N 4 4", "src_P_ref"), (depths, "B D", "depths")])
+        B, N, C, H, W, D = (sizes[k] for k in "BNCHWD")
+        if H % 4 or W % 4:
+            raise ValueError(f"reference size {W}x{H} must be divisible by 4 for the U-Net")
+        model = self.model
+        reg = model.regularizer
+        att = model.attention
+        nl = reg.non_local_cell
+        s = self.cfg.block_size
+        ref_feat = self._fmt(ref_feat.float())
+        states = [_CellState() for _ in range(5)]
+        block_state: torch.Tensor | None = None
+        for start in range(0, D, s):
+            block = depths[:, start : start + s]
+            P = block.shape[1]
+            with sections("warping"):
+                warped = self.warp(src_feats, src_P_ref, block, (H, W))
+            with sections("cost map + view weights"):
+                x = self.cost(ref_feat, warped, B, N)  # (B P, C, H, W)
+            del warped
+            with sections("cell 0 input gates (per block)"):
+                x0 = self.cells[0].input_gates(x)
+                G = x0.shape[1]
+                x0 = x0.view(B, P, G, H, W) if not self.channels_last else _as5(x0, B, P)
+                a_block = None
+                if block_state is not None and self.cells[nl].cell.non_local:
+                    fc = self.cells[nl]
+                    a_block = F.conv2d(self._fmt(block_state.to(x0.dtype)), fc.w_ab, padding=fc.pad)
+            regs = []
+            for p in range(P):
+                logit, h_last = self._step(x0[:, p], states, block_state, a_block, sections)
+                if p % 2 == 0:
+                    regs.append(h_last)
+                yield start + p, logit
+            if att is not None:
+                with sections("depth attention"):
+                    xs = x.view(B, P, C, H, W) if not self.channels_last else _as5(x, B, P)
+                    block_state = self._attention([xs[:, q] for q in range(0, P, 2)], regs, block_state)
+
+    def _attention(self, raw: list[torch.Tensor], regs: list[torch.Tensor], block_state: torch.Tensor | None):
+        """:class:`DepthAttention` on per-plane maps, without stacking them into a 5-D volume.
+
+        Args:
+            raw: the block's every other raw cost map, each (B, C_raw, H, W); fewer than s/2 in a last,
+                partial block (the absent planes are zero, as in :meth:`NR2Net.sweep`).
+            regs: the regularised features of the same planes, each (B, C_reg, H, W).
+            block_state: B(t-1) (B, C_B, H/scale, W/scale) or None (zero).
+
+        Returns:
+            B(t), (B, C_B, H/scale, W/scale) float32.
+        """
+        att = self.model.attention
+        S = att.samples
+        if att.scale > 1:
+            raw = [F.avg_pool2d(r, att.scale) for r in raw]
+            regs = [F.avg_pool2d(r, att.scale) for r in regs]
+        missing = S - len(raw)
+        if missing > 0:
+            raw = raw + [torch.zeros_like(raw[0])] * missing
+            regs = regs + [torch.zeros_like(regs[0])] * missing
+        max_raw, max_reg = raw[0].clone(), regs[0].clone()
+        sum_raw, sum_reg = raw[0].clone(), regs[0].clone()
+        for r, g in zip(raw[1:], regs[1:], strict=True):
+            torch.maximum(max_raw, r, out=max_raw)
+            torch.maximum(max_reg, g, out=max_reg)
+            sum_raw.add_(r)
+            sum_reg.add_(g)
+        pooled = torch.cat([max_raw, max_reg.to(max_raw.dtype), sum_raw.div_(S), sum_reg.div_(S).to(max_raw.dtype)], 1)
+        feat = att.att_res(att.att_conv(self._fmt(pooled)))
+        if block_state is None:
+            block_state = torch.zeros_like(feat)
+        state = self._fmt(block_state.to(raw[0].dtype))
+        g = F.conv2d(torch.cat([*raw, state], dim=1), self.att_gate_w, att.gates.bias, padding=att.gates.padding)
+        g_i, g_f = torch.sigmoid(g.float()).chunk(2, dim=1)
+        return g_i * torch.tanh(feat.float()) + g_f * block_state.float()
+
+    def _step(self, x0g, states, block_state, a_block, sections):
+        """One plane through the five cells; returns (logit (B, H, W), last hidden state)."""
+        reg = self.model.regularizer
+        cells = self.cells
+        nl = reg.non_local_cell
+
+        def extra(k: int, gates_in: torch.Tensor | None, x_in: torch.Tensor | None) -> torch.Tensor | None:
+            """A(d) * B(t-1) for the non-local cell k (None elsewhere or for the first block)."""
+            if k != nl or block_state is None or a_block is None:
+                return None
+            if gates_in is None:  # cells other than the first: the attention x part per plane
+                fc = cells[k]
+                gates_in = F.conv2d(x_in, _cl(fc.cell.conv_a_x.weight), fc.cell.conv_a_x.bias, padding=fc.pad)
+            a = torch.sigmoid((gates_in + a_block).float())
+            return a.mul_(block_state.float())
+
+        hd0 = cells[0].hidden
+        with sections("cell 0"):
+            st = states[0]
+            g = x0g[:, : 4 * hd0]
+            if st.h is not None:
+                g = F.conv2d(st.h, cells[0].w_h, padding=cells[0].pad).add_(g)
+            else:
+                g = g.clone()
+            e = extra(0, x0g[:, 4 * hd0 :], None) if cells[0].cell.non_local else None
+            h0 = st.update(g, e)
+        outs = [h0]
+        with sections("U-Net glue (pool, upsample, head)"):
+            x1 = F.max_pool2d(h0, 2)
+        for k in (1, 2, 3, 4):
+            if k == 2:
+                with sections("U-Net glue (pool, upsample, head)"):
+                    x_in = F.max_pool2d(outs[1], 2)
+            elif k == 3:
+                with sections("U-Net glue (pool, upsample, head)"):
+                    x_in = torch.cat([reg.up1(outs[2]), outs[1]], dim=1)
+            elif k == 4:
+                with sections("U-Net glue (pool, upsample, head)"):
+                    x_in = torch.cat([reg.up2(outs[3]), outs[0]], dim=1)
+            else:
+                x_in = x1
+            with sections(f"cell {k}"):
+                st = states[k]
+                g = cells[k].gates(x_in, st.h)
+                e = extra(k, None, x_in) if cells[k].cell.non_local else None
+                outs.append(st.update(g, e))
+        with sections("U-Net glue (pool, upsample, head)"):
+            logit = reg.head(outs[4])
+        return logit[:, 0].float(), outs[4]
+
+
+def _gn(x: torch.Tensor, norm: nn.GroupNorm) -> torch.Tensor:
+    return norm(x)
+
+
+def group_norm_nhwc(x: torch.Tensor, norm: nn.GroupNorm) -> torch.Tensor:
+    """GroupNorm of a channels-last (N, C, H, W) tensor as reductions over a view (same maths as ``norm(x)``).
+
+    PyTorch's channels-last GroupNorm kernel is several times slower than NCHW for few channels (4 in
+    the view-weight network); here the per-channel sums come from one reduction over the (N, H W, C)
+    view of the NHWC memory and the sums of squares from the diagonal of a C x C Gram matrix (one
+    batched matmul), combined per group in float64, and the affine map is applied in one pass.
+    """
+    N, C, H, W = x.shape
+    G = norm.num_groups
+    if not x.is_contiguous(memory_format=torch.channels_last) or x.dtype != torch.float32 or C > 16:
+        return norm(x)
+    view = x.permute(0, 2, 3, 1).reshape(N, H * W, C)
+    s1 = view.sum(1).double().view(N, G, C // G).sum(2)  # (N, G)
+    s2 = torch.bmm(view.transpose(1, 2), view).diagonal(dim1=1, dim2=2).double().view(N, G, C // G).sum(2)
+    count = H * W * (C // G)
+    mean = s1 / count
+    var = (s2 / count - mean * mean).clamp(min=0.0)
+    rstd = torch.rsqrt(var + norm.eps)
+    scale = rstd.repeat_interleave(C // G, dim=1)
+    shift = -mean.repeat_interleave(C // G, dim=1) * scale
+    if norm.affine:
+        scale = scale * norm.weight.double()
+        shift = shift * norm.weight.double() + norm.bias.double()
+    return torch.addcmul(shift.float().view(N, C, 1, 1), x, scale.float().view(N, C, 1, 1))
+
+
+def _as4(x: torch.Tensor) -> torch.Tensor:
+    """A channels-last (B, N, P, C, H, W) view (memory b n p h w c) as (B N P, C, H, W) channels-last."""
+    C, H, W = x.shape[-3:]
+    return x.permute(*range(x.dim() - 3), -2, -1, -3).reshape(-1, H, W, C).permute(0, 3, 1, 2)
+
+
+def _as5(x: torch.Tensor, B: int, P: int) -> torch.Tensor:
+    """(B P, C, H, W) channels-last -> (B, P, C, H, W) view."""
+    C, H, W = x.shape[1:]
+    return x.permute(0, 2, 3, 1).reshape(B, P, H, W, C).permute(0, 1, 4, 2, 3)
+
+
+def _as6(x: torch.Tensor, B: int, N: int, P: int) -> torch.Tensor:
+    """(B N P, C, H, W) channels-last -> (B, N, P, C, H, W) view."""
+    C, H, W = x.shape[1:]
+    return x.permute(0, 2, 3, 1).reshape(B, N, P, H, W, C).permute(0, 1, 2, 5, 3, 4)
+
