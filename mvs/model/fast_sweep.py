@@ -128,10 +128,16 @@ class FastSweep:
     Args:
         model: the network (in eval mode; its weights are read, never changed).
         channels_last: NHWC memory format for the recurrent part (False: the default NCHW; same maths).
+        chunk_bytes: the most memory the warped source features of one chunk of planes may take; a block
+            of s planes is warped in chunks of planes that fit (peak memory then stays bounded for
+            large images and many sources; it never depends on D).
     """
 
-    def __init__(self, model: NR2Net, channels_last: bool = True) -> None:
+    def __init__(self, model: NR2Net, channels_last: bool = True, chunk_bytes: int = 512 * 2**20) -> None:
+        if chunk_bytes < 1:
+            raise ValueError(f"chunk_bytes must be positive, got {chunk_bytes}")
         self.model = model
+        self.chunk_bytes = chunk_bytes
         self.cfg = model.cfg
         self.channels_last = channels_last
         self.cells = [_FusedCell(c) for c in model.regularizer.cells]
@@ -250,11 +256,25 @@ class FastSweep:
         for start in range(0, D, s):
             block = depths[:, start : start + s]
             P = block.shape[1]
-            with sections("warping"):
-                warped = self.warp(src_feats, src_P_ref, block, (H, W))
-            with sections("cost map + view weights"):
-                x = self.cost(ref_feat, warped, B, N)  # (B P, C, H, W)
-            del warped
+            # Warp and cost maps in chunks of planes whose warped features fit in ``chunk_bytes``,
+            # written into one (B, P, C, H, W) buffer of the block (per-plane work: chunking is exact).
+            chunk = max(1, min(P, self.chunk_bytes // max(1, B * N * C * H * W * 4)))
+            x = None
+            for c0 in range(0, P, chunk):
+                with sections("warping"):
+                    warped = self.warp(src_feats, src_P_ref, block[:, c0 : c0 + chunk], (H, W))
+                with sections("cost map + view weights"):
+                    part = self.cost(ref_feat, warped, B, N)  # (B p, C, H, W)
+                    del warped
+                    if chunk >= P:
+                        x = part
+                    else:
+                        if x is None:
+                            x = self._fmt(part.new_empty(B * P, C, H, W))
+                        p = part.shape[0] // B
+                        xs = x.view(B, P, C, H, W) if not self.channels_last else _as5(x, B, P)
+                        ps = part.view(B, p, C, H, W) if not self.channels_last else _as5(part, B, p)
+                        xs[:, c0 : c0 + p].copy_(ps)
             with sections("cell 0 input gates (per block)"):
                 x0 = self.cells[0].input_gates(x)
                 G = x0.shape[1]
