@@ -1,26 +1,54 @@
-"""Depth-engine benchmark: seconds per view and peak memory over a grid of (H x W, D) and precisions.
+"""Depth-engine benchmark: profile, side-by-side speed-up against a baseline checkout, scale table.
 
-Each configuration runs in a fresh subprocess so its peak resident memory (ru_maxrss) is its own; the
-"added" column is the peak minus the resident memory just before the first view (model loaded, images
-registered), i.e. what inference itself needs. Run:
+Every measurement runs in a fresh subprocess (its peak resident memory is its own). Modes:
 
-    .venv/bin/python benchmarks/depth_benchmark.py --out docs/benchmarks.md
+- ``--profile``: where a view's time goes, per stage, for the baseline engine (``--base``) and this one,
+  with the FLOPs of the recurrent part (counted by ``torch.utils.flop_counter``) against the machine's
+  peak (a large matmul and a large convolution timed in the same run).
+- ``--compare``: whole views, baseline and this engine interleaved (A B A B ...), same inputs, same
+  precision and threads; the depth maps of both are compared, and scored against the ground truth.
+- ``--scale``: seconds per view and peak memory over image size and D.
+
+Results go to ``docs/benchmarks_data/*.json``; ``--out docs/benchmarks.md`` renders every result there.
+
+    git worktree add /tmp/nr2_base 3aa222e
+    .venv/bin/python benchmarks/depth_benchmark.py --base /tmp/nr2_base --profile --compare --scale \\
+        --out docs/benchmarks.md
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
-GRID = [((160, 128), (128, 512)), ((320, 256), (128,))]
-PRECISIONS = ("fp32", "bf16")
+ROOT = Path(__file__).resolve().parent.parent
+DATA = ROOT / "docs" / "benchmarks_data"
+CHECKPOINT = ROOT / "mvs" / "weights" / "nr2net.pt"
+PROFILE_SECTIONS = (
+    "feature net (per view)",
+    "warping",
+    "cost map + view weights",
+    "cell 0 input gates (per block)",
+    "cell 0",
+    "cell 1",
+    "cell 2",
+    "cell 3",
+    "cell 4",
+    "U-Net glue (pool, upsample, head)",
+    "depth attention",
+    "online WTA",
+)
+RECURRENT = ("cell 0 input gates (per block)", "cell 0", "cell 1", "cell 2", "cell 3", "cell 4",
+             "U-Net glue (pool, upsample, head)")
 
 
 def rss_mib() -> float:
@@ -28,119 +56,493 @@ def rss_mib() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def run_one(width: int, height: int, num_depth: int, precision: str, views: int, checkpoint: str | None) -> dict:
-    """Inside the subprocess: time one reference view with ``views - 1`` sources."""
+def machine() -> dict:
+    import torch
+
+    cpu = "unknown"
+    with contextlib.suppress(OSError, StopIteration):
+        cpu = next(ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name"))
+    return {"cpu": cpu, "cores": os.cpu_count(), "torch": torch.__version__, "python": platform.python_version(),
+            "loadavg": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+
+
+# ---------------------------------------------------------------- inside a subprocess
+
+
+def _scene(width: int, height: int, views: int, synthetic: bool):
+    """(images, cameras, gt depth of view 0 or None): a synthetic scene, or random images on a rig."""
+    import numpy as np
+
+    from mvs.io.cams import Camera
+
+    if synthetic:
+        from mvs.synth import generate_sample
+
+        sample = generate_sample(3_000_000, kind="object", views=views, size=(width, height))
+        order = [0] + [s for s, _ in sample.pairs[0]][: views - 1]
+        return [sample.images[v] for v in order], [sample.cameras[v] for v in order], sample.gt_depths[0]
+    f = 1.2 * width
+    K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    cams = []
+    for v in range(views):
+        E = np.eye(4)
+        E[0, 3] = 0.1 * v
+        cams.append(Camera(K=K, cam_T_world=E, depth_min=1.0, depth_max=6.0))
+    return [rng.integers(0, 255, (height, width, 3), dtype=np.uint8) for _ in range(views)], cams, None
+
+
+class _Clock:
+    """CPU seconds per named section (the engine runs single-stream on the CPU, so CPU time is op time)."""
+
+    def __init__(self) -> None:
+        self.cpu: dict[str, float] = {}
+        self.flops: dict[str, int] = {}
+        self.counter = None
+
+    @contextlib.contextmanager
+    def section(self, name: str):
+        f0 = self.counter.get_total_flops() if self.counter is not None else 0
+        t0 = time.process_time()
+        try:
+            yield
+        finally:
+            self.cpu[name] = self.cpu.get(name, 0.0) + time.process_time() - t0
+            if self.counter is not None:
+                self.flops[name] = self.flops.get(name, 0) + self.counter.get_total_flops() - f0
+
+
+def _wrap(obj, attr: str, clock: _Clock, name: str) -> None:
+    fn = getattr(obj, attr)
+
+    def timed(*a, **k):
+        with clock.section(name):
+            return fn(*a, **k)
+
+    setattr(obj, attr, timed)
+
+
+def _instrument_reference(model, clock: _Clock) -> None:
+    """Section timers around the reference engine's stages (works on the baseline checkout too)."""
+    import mvs.model.nr2net as nr2
+
+    _wrap(nr2, "warp_to_reference", clock, "warping")
+    _wrap(nr2, "cost_maps", clock, "cost map + view weights")
+    cells = model.regularizer.cells
+    _wrap(cells[0], "input_gates", clock, "cell 0 input gates (per block)")
+    _wrap(cells[0], "step", clock, "cell 0")
+    for k in range(1, 5):
+        _wrap(cells[k], "forward", clock, f"cell {k}")
+    _wrap(model.regularizer, "step", clock, "_unet step")
+    if model.attention is not None:
+        _wrap(model.attention, "forward", clock, "depth attention")
+
+
+def _estimator(model, num_depth: int, views: int, engine: str, compile: bool = False):
+    from mvs.inference import DepthEstimator, InferenceOptions
+
+    kw = {"num_depth": num_depth, "num_src": views - 1, "precision": "fp32", "device": "cpu"}
+    if engine == "new":
+        kw["engine"] = "fast"
+        kw["compile"] = compile
+    return DepthEstimator(model, InferenceOptions(**kw))
+
+
+def run_view(spec: dict) -> dict:
+    """One whole reference view (after a warm-up), optionally profiled by section, in this process."""
     import numpy as np
     import torch
 
-    from mvs.inference import DepthEstimator, InferenceOptions
-    from mvs.io.cams import Camera
-    from mvs.model import NR2Config, build_model
+    import mvs.inference as inference
     from mvs.model.checkpoint import load_model
 
-    torch.manual_seed(0)
-    model = load_model(checkpoint)[0] if checkpoint else build_model(NR2Config())
-    f = 1.2 * width
-    K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
-
-    def cam(tx: float) -> Camera:
-        E = np.eye(4)
-        E[0, 3] = tx
-        return Camera(K=K, cam_T_world=E, depth_min=1.0, depth_max=6.0)
-
-    est = DepthEstimator(model, InferenceOptions(num_depth=num_depth, num_src=views - 1, precision=precision,
-                                                 device="cpu"))
-    rng = np.random.default_rng(0)
-    for v in range(views):
-        est.add_view(v, rng.integers(0, 255, (height, width, 3), dtype=np.uint8), cam(0.1 * v))
-    for v in range(views):
+    torch.set_num_threads(spec["threads"])
+    engine = spec["engine"]
+    model = load_model(spec["checkpoint"])[0].eval()
+    images, cams, gt = _scene(spec["width"], spec["height"], spec["views"], spec.get("synthetic", False))
+    srcs = list(range(1, spec["views"]))
+    clock = _Clock()
+    compile = spec.get("compile", False)
+    est = _estimator(model, spec["num_depth"], spec["views"], engine, compile)
+    warm = _estimator(model, model.cfg.block_size, spec["views"], engine, compile)
+    if compile:  # the same compiled stages for the warm-up and the timed view
+        warm._fast = est._fast
+    for v, (im, cam) in enumerate(zip(images, cams, strict=True)):
+        warm.add_view(v, im, cam)
+    w0 = time.perf_counter()
+    warm.estimate(0, srcs)  # one-off kernel selection, allocations (and compilation), not part of the timing
+    warm_seconds = time.perf_counter() - w0
+    for v, (im, cam) in enumerate(zip(images, cams, strict=True)):
+        est.add_view(v, im, cam)
+    t0 = time.process_time()
+    w0 = time.perf_counter()
+    for v in range(spec["views"]):
         est.features(v)
-    warm = DepthEstimator(model, InferenceOptions(num_depth=8, num_src=views - 1, precision=precision, device="cpu"))
-    for v in range(views):
-        warm.add_view(v, est._images[v], est.camera(v))
-    warm.estimate(0, list(range(1, views)))  # one-off kernel selection, not part of the timing
-    del warm
+    feat_cpu, feat_wall = (time.process_time() - t0) / spec["views"], (time.perf_counter() - w0) / spec["views"]
+    profiled = spec.get("profile", False)
+    if profiled:
+        if engine == "new":
+            sections = clock.section
+        else:
+            _instrument_reference(model, clock)
+            sections = None
+        _wrap(inference.OnlineWTA, "update", clock, "online WTA")
+    if spec.get("count_flops"):
+        from torch.utils.flop_counter import FlopCounterMode
+
+        clock.counter = FlopCounterMode(display=False)
+        clock.counter.__enter__()
     before = rss_mib()
-    start, cpu_start = time.perf_counter(), time.process_time()
-    est.estimate(0, list(range(1, views)))
-    seconds, cpu = time.perf_counter() - start, time.process_time() - cpu_start
+    t0, w0 = time.process_time(), time.perf_counter()
+    if profiled and engine == "new":
+        result = est.estimate_many([0], [srcs], sections)[0]
+    else:
+        result = est.estimate(0, srcs)
+    cpu, wall = time.process_time() - t0, time.perf_counter() - w0
+    if clock.counter is not None:
+        clock.counter.__exit__(None, None, None)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return {"seconds": seconds, "cpu_seconds": cpu, "peak_mib": peak, "added_mib": peak - before}
+    out = {"cpu_seconds": cpu, "seconds": wall, "feature_cpu_seconds": feat_cpu, "feature_seconds": feat_wall,
+           "peak_mib": peak, "added_mib": peak - before, "sections": clock.cpu, "flops": clock.flops,
+           "loadavg": os.getloadavg(), "warmup_seconds": warm_seconds,
+           "compiled": bool(compile and est._fast is not None and est._fast.compiled)}
+    if "_unet step" in clock.cpu:  # the reference engine: the U-Net glue is its step minus the cells
+        step = clock.cpu.pop("_unet step")
+        clock.cpu["U-Net glue (pool, upsample, head)"] = step - sum(clock.cpu.get(f"cell {k}", 0.0) for k in range(5))
+        if "_unet step" in clock.flops:
+            fstep = clock.flops.pop("_unet step")
+            clock.flops["U-Net glue (pool, upsample, head)"] = fstep - sum(
+                clock.flops.get(f"cell {k}", 0) for k in range(5))
+    if spec.get("save"):
+        np.savez(spec["save"], depth=result.depth, confidence=result.confidence,
+                 gt=gt if gt is not None else np.zeros(0))
+    return out
+
+
+def run_peak(spec: dict) -> dict:
+    """The machine's fp32 peak in this process: a 2048^3 matmul and a 64->64 3x3 conv at 320x256 (NHWC)."""
+    import torch
+
+    torch.set_num_threads(spec["threads"])
+
+    def best(fn, n=5) -> float:
+        fn()
+        t = []
+        for _ in range(n):
+            t0 = time.process_time()
+            fn()
+            t.append(time.process_time() - t0)
+        return min(t)
+
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    mm = 2 * 2048**3 / best(lambda: a @ b) / 1e9
+    conv = torch.nn.Conv2d(64, 64, 3, padding=1).to(memory_format=torch.channels_last)
+    x = torch.randn(1, 64, 256, 320).contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        cv = 2 * 64 * 64 * 9 * 256 * 320 / best(lambda: conv(x)) / 1e9
+    big = torch.randn(64 * 2**20)  # 256 MiB
+    dst = torch.empty_like(big)
+    copy = 2 * big.numel() * 4 / best(lambda: dst.copy_(big)) / 1e9  # read + write
+    return {"matmul_gflops": mm, "conv_gflops": cv, "copy_gbs": copy}
+
+
+# ---------------------------------------------------------------- the driver
+
+
+def sub(spec: dict, base: Path | None) -> dict:
+    env = dict(os.environ)
+    if spec.get("engine") == "base":
+        if base is None:
+            raise SystemExit("--base DIR (a checkout of the baseline commit) is needed for this mode")
+        env["PYTHONPATH"] = str(base)
+    else:
+        env["PYTHONPATH"] = str(ROOT)
+    cmd = [sys.executable, __file__, "--one", json.dumps(spec)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tempfile.gettempdir())
+    if proc.returncode:
+        raise SystemExit(f"benchmark subprocess failed ({spec}):\n{proc.stderr[-3000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def do_profile(args) -> dict:
+    common = {"width": 320, "height": 256, "views": args.views, "threads": args.threads,
+              "checkpoint": str(CHECKPOINT), "num_depth": args.profile_planes, "profile": True}
+    out = {"machine": machine(), "threads": args.threads, "planes": args.profile_planes, "views": args.views}
+    out["peak"] = sub({"mode": "peak", "threads": args.threads}, None)
+    for engine in ("base", "new"):
+        out[engine] = sub({**common, "engine": engine}, args.base)
+        out[engine + "_flops"] = sub({**common, "engine": engine, "count_flops": True, "num_depth": 8,
+                                      "profile": True}, args.base)["flops"]
+        # Dispatch / Python cost per plane: the same sweep at 16x16, where the kernels themselves are tiny.
+        tiny = sub({**common, "engine": engine, "width": 16, "height": 16, "profile": False}, args.base)
+        out[engine + "_tiny_plane_ms"] = 1e3 * tiny["cpu_seconds"] / args.profile_planes
+        print(f"profile {engine}: {out[engine]['cpu_seconds']:.1f} s CPU for {args.profile_planes} planes", flush=True)
+    if args.compiled:
+        res = sub({**common, "engine": "new", "compile": True, "profile": False}, args.base)
+        out["new_compiled"] = {"ms_per_plane": 1e3 * res["cpu_seconds"] / args.profile_planes,
+                               "compile_seconds": res["warmup_seconds"], "compiled": res["compiled"]}
+        print(f"profile new+compile: {out['new_compiled']}", flush=True)
+    out["peak_after"] = sub({"mode": "peak", "threads": args.threads}, None)
+    return out
+
+
+def do_compare(args) -> dict:
+    tmp = Path(tempfile.mkdtemp(prefix="nr2_cmp_"))
+    common = {"width": 320, "height": 256, "views": args.views, "threads": args.threads, "synthetic": True,
+              "checkpoint": str(CHECKPOINT), "num_depth": args.compare_depth}
+    runs = []
+    for rep in range(args.reps):
+        for engine in ("base", "new"):
+            res = sub({**common, "engine": engine, "save": str(tmp / f"{engine}{rep}.npz")}, args.base)
+            res.update(engine=engine, rep=rep)
+            runs.append(res)
+            print(f"compare {engine} #{rep}: {res['seconds']:.1f} s wall, {res['cpu_seconds']:.1f} s CPU, "
+                  f"load {res['loadavg'][0]:.1f}", flush=True)
+    import numpy as np
+
+    from mvs.evaluation import depth_scores
+
+    a, b = np.load(tmp / "base0.npz"), np.load(tmp / "new0.npz")
+    rel = np.abs(a["depth"] - b["depth"]) / a["depth"]
+    quality = {e: depth_scores(z["depth"], z["gt"]).figures() for e, z in (("base", a), ("new", b))}
+    same = {"max_rel_depth": float(rel.max()), "median_rel_depth": float(np.median(rel)),
+            "share_rel_below_1e-4": float((rel < 1e-4).mean()),
+            "max_abs_confidence": float(np.abs(a["confidence"] - b["confidence"]).max()),
+            "repeat_identical": bool(np.array_equal(np.load(tmp / "new0.npz")["depth"],
+                                                    np.load(tmp / f"new{args.reps - 1}.npz")["depth"]))}
+    return {"machine": machine(), "threads": args.threads, "views": args.views, "D": args.compare_depth,
+            "runs": runs, "agreement": same, "quality": quality}
+
+
+SCALE_SIZES = ((160, 128), (320, 256), (640, 512))
+SCALE_DEPTHS = (64, 128, 256, 512)
+
+
+def do_scale(args) -> dict:
+    rows = []
+    for w, h in SCALE_SIZES:
+        for d in SCALE_DEPTHS:
+            full = w * h <= 160 * 128 or (w * h <= 320 * 256 and d <= 64)
+            planes = d if full else args.scale_planes
+            res = sub({"width": w, "height": h, "views": args.views, "threads": args.threads, "engine": "new",
+                       "checkpoint": str(CHECKPOINT), "num_depth": planes}, None)
+            per_plane = (res["cpu_seconds"]) / planes
+            rows.append({"size": f"{w}x{h}", "D": d, "planes_run": planes, "full": full,
+                         "cpu_s_per_view": res["feature_cpu_seconds"] + res["cpu_seconds"] * d / planes,
+                         "ms_per_plane": 1e3 * per_plane, "peak_mib": res["peak_mib"], "added_mib": res["added_mib"],
+                         "loadavg": res["loadavg"]})
+            print(f"scale {w}x{h} D={d}: {rows[-1]['cpu_s_per_view']:.1f} s CPU/view "
+                  f"({'full' if full else f'{planes} planes'}), peak {res['peak_mib']:.0f} MiB", flush=True)
+    return {"machine": machine(), "threads": args.threads, "views": args.views, "rows": rows}
+
+
+# ---------------------------------------------------------------- rendering
+
+
+def _svg_plot(rows: list[dict], path: Path) -> None:
+    """A log-log plot of CPU seconds per view against D, one line per image size (plain SVG)."""
+    import math
+
+    W, H, L, B = 560, 360, 70, 50
+    xs = [math.log2(d) for d in SCALE_DEPTHS]
+    ys = [math.log10(r["cpu_s_per_view"]) for r in rows]
+    y0, y1 = math.floor(min(ys)), math.ceil(max(ys))
+    x0, x1 = min(xs), max(xs)
+
+    def px(x: float, y: float) -> tuple[float, float]:
+        return L + (x - x0) / (x1 - x0) * (W - L - 20), H - B - (y - y0) / (y1 - y0) * (H - B - 20)
+
+    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" font-family="sans-serif" '
+             f'font-size="12"><rect width="{W}" height="{H}" fill="white"/>']
+    for d in SCALE_DEPTHS:
+        x, _ = px(math.log2(d), y0)
+        parts.append(f'<line x1="{x}" y1="20" x2="{x}" y2="{H - B}" stroke="#ddd"/>'
+                     f'<text x="{x}" y="{H - B + 16}" text-anchor="middle">{d}</text>')
+    for e in range(y0, y1 + 1):
+        _, y = px(x0, e)
+        parts.append(f'<line x1="{L}" y1="{y}" x2="{W - 20}" y2="{y}" stroke="#ddd"/>'
+                     f'<text x="{L - 6}" y="{y + 4}" text-anchor="end">{10.0 ** e:g}</text>')
+    parts.append(f'<text x="{(W + L) / 2}" y="{H - 12}" text-anchor="middle">depth planes D</text>'
+                 f'<text x="16" y="{H / 2}" transform="rotate(-90 16 {H / 2})" text-anchor="middle">'
+                 f'CPU s / view</text>')
+    colours = ("#1f77b4", "#d62728", "#2ca02c")
+    for (w, h), colour in zip(SCALE_SIZES, colours, strict=True):
+        pts = [px(math.log2(r["D"]), math.log10(r["cpu_s_per_view"])) for r in rows if r["size"] == f"{w}x{h}"]
+        parts.append('<polyline fill="none" stroke="{}" stroke-width="2" points="{}"/>'.format(
+            colour, " ".join(f"{x:.1f},{y:.1f}" for x, y in pts)))
+        x, y = pts[-1]
+        parts.append(f'<text x="{x - 4}" y="{y - 8}" text-anchor="end" fill="{colour}">{w}x{h}</text>')
+    parts.append("</svg>")
+    path.write_text("\n".join(parts) + "\n")
+
+
+def render() -> str:
+    def load(name: str) -> dict | None:
+        p = DATA / f"{name}.json"
+        return json.loads(p.read_text()) if p.exists() else None
+
+    prof, cmp, scale = load("profile"), load("compare"), load("scale")
+    lines = ["# Depth-engine benchmark", "",
+             "Written by `benchmarks/depth_benchmark.py` from the measurements in `docs/benchmarks_data/`.",
+             "Baseline = the engine at commit 3aa222e (main before issue 10), loaded from a `git worktree` of it",
+             "in the same benchmark run; new = this checkout (`InferenceOptions(engine=\"fast\")`, the default).",
+             "Both run the shipped checkpoint, fp32, the same inputs and the same number of threads. CPU s is the",
+             "process CPU time (the machine is shared; CPU time is far less sensitive to other load than wall",
+             "time, and with one thread it is the engine's own op time).", ""]
+    if cmp:
+        m = cmp["machine"]
+        runs = cmp["runs"]
+        lines += [f"## Side by side: 320x256, D = {cmp['D']}, {cmp['views'] - 1} sources, fp32, "
+                  f"{cmp['threads']} thread(s)", "",
+                  f"Machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']}, {m['date']}; load average "
+                  f"(1 min) before: {m['loadavg'][0]:.1f}. Runs interleaved A B A B; synthetic scene (seed 3000000, "
+                  "object) so the depth maps can be scored against the ground truth.", "",
+                  "| run | engine | s / view (wall) | CPU s / view | load (1 min) | peak MiB |",
+                  "|---|---|---|---|---|---|"]
+        for r in runs:
+            lines.append(f"| {r['rep'] + 1} | {r['engine']} | {r['seconds']:.1f} | {r['cpu_seconds']:.1f} | "
+                         f"{r['loadavg'][0]:.1f} | {r['peak_mib']:.0f} |")
+        med = {}
+        for e in ("base", "new"):
+            cpus = sorted(r["cpu_seconds"] for r in runs if r["engine"] == e)
+            walls = sorted(r["seconds"] for r in runs if r["engine"] == e)
+            med[e] = (cpus[len(cpus) // 2], walls[len(walls) // 2])
+        pairs = zip([r for r in runs if r["engine"] == "base"], [r for r in runs if r["engine"] == "new"], strict=True)
+        ratios = [a["cpu_seconds"] / b["cpu_seconds"] for a, b in pairs]
+        ag, q = cmp["agreement"], cmp["quality"]
+        lines += ["", f"**Speed-up: {med['base'][0] / med['new'][0]:.2f}x in CPU time per view** (median "
+                  f"{med['base'][0]:.1f} s -> {med['new'][0]:.1f} s; pairwise ratios "
+                  f"{', '.join(f'{x:.2f}' for x in ratios)}); wall time {med['base'][1]:.1f} s -> "
+                  f"{med['new'][1]:.1f} s "
+                  f"({med['base'][1] / med['new'][1]:.2f}x).", "",
+                  f"Same depth maps: relative depth difference max {ag['max_rel_depth']:.1e}, median "
+                  f"{ag['median_rel_depth']:.1e}, {100 * ag['share_rel_below_1e-4']:.2f} % of pixels within 1e-4; "
+                  f"confidence difference max {ag['max_abs_confidence']:.1e}. Against the ground truth: abs_rel "
+                  f"{q['base']['abs_rel']:.4f} (baseline) vs {q['new']['abs_rel']:.4f} (new), within 1 %: "
+                  f"{q['base']['within_1']:.4f} vs {q['new']['within_1']:.4f}. Stated tolerance (tested by "
+                  "`tests/test_fast_sweep.py`): logits within 1e-4 of the reference engine on random-weight "
+                  "models, depth within 1e-5 relative except at pixels whose two best planes are tied to float "
+                  "rounding.", ""]
+    if prof:
+        m = prof["machine"]
+        pk = prof["peak"]
+        n = prof["planes"]
+        lines += [f"## Profile: where a view's time goes (320x256, {prof['views'] - 1} sources, fp32, "
+                  f"{prof['threads']} thread(s))", "",
+                  f"Machine: {m['cpu']}, {m['cores']} cores, load average (1 min) {m['loadavg'][0]:.1f}. "
+                  f"Command: `benchmarks/depth_benchmark.py --profile`. The first {n} planes of a sweep "
+                  f"({n // 8} blocks; every stage's cost per plane is constant along a streaming sweep), CPU ms "
+                  "per plane; the feature net per view. Peak of this machine, timed in the same run: matmul "
+                  f"2048^3 {pk['matmul_gflops']:.0f} GFLOP/s, conv 64->64 3x3 NHWC {pk['conv_gflops']:.0f} "
+                  f"GFLOP/s (again at the end: {prof['peak_after']['matmul_gflops']:.0f} / "
+                  f"{prof['peak_after']['conv_gflops']:.0f}); memory copy {pk.get('copy_gbs', 0):.1f} GB/s "
+                  "(read + write).", "",
+                  "| stage | baseline ms | new ms | baseline GFLOP/s | new GFLOP/s |", "|---|---|---|---|---|"]
+        for name in PROFILE_SECTIONS:
+            vals = []
+            for e in ("base", "new"):
+                if name == "feature net (per view)":
+                    vals.append(1e3 * prof[e]["feature_cpu_seconds"])
+                else:
+                    vals.append(1e3 * prof[e]["sections"].get(name, 0.0) / n)
+            gf = []
+            for e, v in zip(("base", "new"), vals, strict=True):
+                fl = prof[e + "_flops"].get(name, 0) / 8  # counted over 8 planes
+                gf.append(f"{fl / (v / 1e3) / 1e9:.0f}" if fl and v and name != "feature net (per view)" else "")
+            lines.append(f"| {name} | {vals[0]:.1f} | {vals[1]:.1f} | {gf[0]} | {gf[1]} |")
+        tot = {e: 1e3 * prof[e]["cpu_seconds"] / n for e in ("base", "new")}
+        named = {e: sum(1e3 * prof[e]["sections"].get(s, 0.0) / n for s in PROFILE_SECTIONS[1:]) for e in tot}
+        lines.append(f"| outside the named stages (sweep loop, bookkeeping) | {tot['base'] - named['base']:.1f} | "
+                     f"{tot['new'] - named['new']:.1f} | | |")
+        lines.append(f"| **total per plane** | **{tot['base']:.1f}** | **{tot['new']:.1f}** | | |")
+        rec = {}
+        for e in ("base", "new"):
+            t = sum(prof[e]["sections"].get(s, 0.0) for s in RECURRENT) / n
+            f = sum(prof[e + "_flops"].get(s, 0) for s in RECURRENT) / 8
+            rec[e] = (f / 1e9, f / t / 1e9 if t else 0.0)
+        allf = {e: sum(prof[e + "_flops"].values()) / 8 / 1e9 for e in ("base", "new")}
+        lines += ["", f"Recurrent part (cell 0 input gates, the five cells, U-Net glue): {rec['new'][0]:.2f} GFLOP per "
+                  f"plane; achieved {rec['base'][1]:.0f} GFLOP/s (baseline) and {rec['new'][1]:.0f} GFLOP/s (new) = "
+                  f"{100 * rec['base'][1] / pk['matmul_gflops']:.0f} % and "
+                  f"{100 * rec['new'][1] / pk['matmul_gflops']:.0f} % "
+                  f"of the measured matmul peak. The whole plane: {allf['new']:.2f} GFLOP counted "
+                  f"(convolutions and matmuls; the elementwise work of warping, cost maps and gates is not counted) "
+                  f"-> {allf['new'] / (tot['new'] / 1e3):.0f} GFLOP/s overall (new). Dispatch and Python cost per "
+                  f"plane, measured as the same sweep at 16x16 where the kernels are negligible: "
+                  f"{prof['base_tiny_plane_ms']:.1f} ms (baseline), {prof['new_tiny_plane_ms']:.1f} ms (new).",
+                  "", f"Floor at this peak: {allf['new']:.2f} GFLOP per plane at {pk['matmul_gflops']:.0f} GFLOP/s is "
+                  f"{1e3 * allf['new'] / pk['matmul_gflops']:.0f} ms per plane, so even a perfect engine would be "
+                  "at most "
+                  f"{tot['base'] / (1e3 * allf['new'] / pk['matmul_gflops']):.1f}x faster than the baseline's "
+                  f"{tot['base']:.0f} ms per plane on this machine.", ""]
+    if prof and "new_compiled" in prof:
+        c = prof["new_compiled"]
+        lines += [f"With `InferenceOptions(compile=True)` (torch.compile, inductor, of the warping + cost maps and "
+                  f"the LSTM updates): {c['ms_per_plane']:.1f} ms per plane after {c['compile_seconds']:.0f} s of "
+                  f"compilation (once per image size and process); compiled: {c['compiled']}.", ""]
+    if scale:
+        m = scale["machine"]
+        lines += [f"## Scale: image size and D (new engine, fp32, {scale['views'] - 1} sources, {scale['threads']} "
+                  "thread(s))", "",
+                  f"Machine: {m['cpu']}, load average (1 min) {m['loadavg'][0]:.1f}. CPU s / view = feature net of "
+                  "the view + D x the per-plane cost. Rows marked 'prefix' time the first planes of the sweep "
+                  "and scale by D (the per-plane cost is constant in a streaming sweep; the full rows show it); "
+                  "their peak memory is that of the prefix run, which is the full run's: nothing grows with D.",
+                  "", "| size | D | planes run | CPU s / view | ms / plane | peak MiB | added MiB |",
+                  "|---|---|---|---|---|---|---|"]
+        for r in scale["rows"]:
+            lines.append(f"| {r['size']} | {r['D']} | {r['planes_run']}{'' if r['full'] else ' (prefix)'} | "
+                         f"{r['cpu_s_per_view']:.1f} | {r['ms_per_plane']:.1f} | {r['peak_mib']:.0f} | "
+                         f"{r['added_mib']:.0f} |")
+        lines += ["", "![CPU seconds per view against D](images/benchmark_scale.svg)", ""]
+        fulls = [r for r in scale["rows"] if r["full"] and r["size"] == "160x128"]
+        if fulls:
+            lo, hi = min(r["peak_mib"] for r in fulls), max(r["peak_mib"] for r in fulls)
+            lines += [f"Peak memory against D, full runs at 160x128: {lo:.0f} to {hi:.0f} MiB for D = 64 to 512 "
+                      "(flat: the probability volume is never stored).", ""]
+    lines += [
+        "## Reduced precision (bf16 autocast on CPU; fp16/bf16 on CUDA)", "",
+        "bf16/fp16 run the reference engine (the fast engine is fp32; under autocast its different rounding",
+        "points left the stated tolerance below). Stated tolerance against fp32, checked with the shipped",
+        "model by `tests/test_shipped_model.py::test_bf16_depth_stays_within_the_stated_tolerance_of_fp32`:",
+        "confidence within 0.02 everywhere, median relative depth difference below 0.1 %, at least 75 % of",
+        "the pixels within 1 % (the others are pixels whose two best planes are nearly tied and flip), and",
+        "the mean relative error against the ground truth within 5 % of the fp32 one (+ 0.01).", ""]
+    return "\n".join(lines)
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--out", type=Path, default=None, help="Markdown file to write (e.g. docs/benchmarks.md).")
-    ap.add_argument("--views", type=int, default=5, help="Views per reference (reference + sources).")
-    ap.add_argument("--checkpoint", default=None, help="Checkpoint (default: a freshly initialised network).")
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--base", type=Path, default=None, help="checkout of the baseline commit (for --profile/--compare)")
+    ap.add_argument("--profile", action="store_true", help="stage profile of the baseline and the new engine")
+    ap.add_argument("--compare", action="store_true", help="side-by-side whole views, A B A B")
+    ap.add_argument("--scale", action="store_true", help="the scale table over image size and D")
+    ap.add_argument("--out", type=Path, default=None, help="Markdown file to render all results into")
+    ap.add_argument("--views", type=int, default=5, help="views per reference (reference + sources)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads in every run")
+    ap.add_argument("--reps", type=int, default=2, help="A B repetitions of --compare")
+    ap.add_argument("--compare-depth", type=int, default=192)
+    ap.add_argument("--profile-planes", type=int, default=16)
+    ap.add_argument("--compiled", action="store_true", help="--profile also times InferenceOptions(compile=True)")
+    ap.add_argument("--scale-planes", type=int, default=16, help="planes timed per prefix row of --scale")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one:
-        w, h, d, p = args.one.split(",")
-        print(json.dumps(run_one(int(w), int(h), int(d), p, args.views, args.checkpoint)))
+        spec = json.loads(args.one)
+        print(json.dumps(run_peak(spec) if spec.get("mode") == "peak" else run_view(spec)))
         return
-    import torch
-
-    rows = []
-    for (w, h), depths in GRID:
-        for d in depths:
-            for p in PRECISIONS:
-                cmd = [sys.executable, __file__, "--one", f"{w},{h},{d},{p}", "--views", str(args.views)]
-                if args.checkpoint:
-                    cmd += ["--checkpoint", args.checkpoint]
-                res = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
-                rows.append({"size": f"{w}x{h}", "D": d, "precision": p, **res})
-                print(f"{w}x{h} D={d:4d} {p}: {res['seconds']:7.2f} s/view ({res['cpu_seconds']:7.2f} s CPU)  "
-                      f"peak {res['peak_mib']:7.0f} MiB "
-                      f"(+{res['added_mib']:.0f} MiB)", flush=True)
-    cpu = "unknown"
-    try:
-        cpu = next(ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    lines = [
-        "# Depth-engine benchmark",
-        "",
-        f"Machine: {cpu}, {os.cpu_count()} cores, torch {torch.__version__} ({torch.get_num_threads()} threads), "
-        f"Python {platform.python_version()}; {args.views} views per reference (1 + {args.views - 1} sources); "
-        f"date {time.strftime('%Y-%m-%d')}.",
-        "Command: `OMP_NUM_THREADS=1 .venv/bin/python benchmarks/depth_benchmark.py --out docs/benchmarks.md`",
-        "(one thread: on a 2-core machine shared with other work, two OpenMP threads that lose their core to",
-        "another process make every parallel region wait; measured here, that made a view 30x slower).",
-        "s / view = wall time of one reference view; CPU s = process CPU time of it (all threads), which is",
-        "less sensitive to other load on a shared machine. Peak = peak resident memory of the process",
-        "(ru_maxrss); added = peak minus the resident memory just before the view (network and cached image",
-        "features already in memory).",
-        "",
-        "| size | D | precision | s / view | CPU s / view | peak MiB | added MiB |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    lines += [f"| {r['size']} | {r['D']} | {r['precision']} | {r['seconds']:.2f} | {r['cpu_seconds']:.2f} | "
-              f"{r['peak_mib']:.0f} | {r['added_mib']:.0f} |" for r in rows]
-    lines += ["", "## Peak memory against D (flat: the probability volume is never stored)", ""]
-    for size in sorted({r["size"] for r in rows}):
-        for p in PRECISIONS:
-            sel = {r["D"]: r for r in rows if r["size"] == size and r["precision"] == p}
-            if 128 in sel and 512 in sel:
-                a, b = sel[128]["peak_mib"], sel[512]["peak_mib"]
-                lines.append(f"- {size} {p}: peak {a:.0f} MiB at D=128, {b:.0f} MiB at D=512 "
-                             f"({100 * (b - a) / a:+.1f} %); added {sel[128]['added_mib']:.0f} vs "
-                             f"{sel[512]['added_mib']:.0f} MiB")
-    lines += [
-        "",
-        "## Reduced precision (bf16 autocast on CPU; fp16/bf16 on CUDA)",
-        "",
-        "Stated tolerance against fp32, checked with the shipped model by",
-        "`tests/test_shipped_model.py::test_bf16_depth_stays_within_the_stated_tolerance_of_fp32`: confidence",
-        "within 0.02 everywhere, median relative depth difference below 0.1 %, at least 75 % of the pixels within",
-        "1 % (the others are pixels whose two best planes are nearly tied and flip), and the mean relative",
-        "error against the ground truth within 5 % of the fp32 one (+ 0.01).",
-    ]
-    text = "\n".join(lines) + "\n"
+    DATA.mkdir(parents=True, exist_ok=True)
+    for flag, fn, name in ((args.profile, do_profile, "profile"), (args.compare, do_compare, "compare"),
+                           (args.scale, do_scale, "scale")):
+        if flag:
+            (DATA / f"{name}.json").write_text(json.dumps(fn(args), indent=1) + "\n")
+    scale = DATA / "scale.json"
+    if scale.exists():
+        _svg_plot(json.loads(scale.read_text())["rows"], ROOT / "docs" / "images" / "benchmark_scale.svg")
+    text = render()
     print(text)
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text)
+        args.out.write_text(text + "\n")
 
 
 if __name__ == "__main__":

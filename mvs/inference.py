@@ -210,6 +210,9 @@ class InferenceOptions:
             (:meth:`NR2Net.sweep`, the training path); the same maths, equal within float rounding.
             bf16/fp16 always run the reference engine.
         channels_last: NHWC memory format in the fast engine (faster on CPUs; same maths).
+        compile: ``torch.compile`` the fast engine's warping + cost maps and LSTM updates (needs a C++
+            compiler on the CPU; compiling takes minutes per image size on a small CPU; falls back to
+            eager execution with a warning when it fails).
     """
 
     num_depth: int = 256
@@ -222,6 +225,7 @@ class InferenceOptions:
     confidence_radius: int = 2
     engine: str = "fast"
     channels_last: bool = True
+    compile: bool = False
 
     def __post_init__(self) -> None:
         if self.num_depth < 2:
@@ -273,7 +277,7 @@ class DepthEstimator:
         # the result further from fp32 than the stated tolerance of the reduced-precision mode
         # (tests/test_shipped_model.py), so reduced precision keeps the reference engine.
         fast = self.options.engine == "fast" and self.precision == "fp32"
-        self._fast = FastSweep(self.model, self.options.channels_last) if fast else None
+        self._fast = FastSweep(self.model, self.options.channels_last, compile=self.options.compile) if fast else None
         self._images: dict[int, np.ndarray] = {}
         self._cameras: dict[int, Camera] = {}
         self._features: dict[int, torch.Tensor] = {}

@@ -24,6 +24,7 @@ The state_dict of the network is untouched: the fused weights are derived tensor
 from __future__ import annotations
 
 import contextlib
+import warnings
 from collections.abc import Callable, Iterator
 
 import torch
@@ -94,6 +95,59 @@ class _FusedCell:
         return F.conv2d(torch.cat([x, h], dim=1), self.w_xh, self.b_x, padding=self.pad)
 
 
+def lstm_pointwise(
+    gates: torch.Tensor, c: torch.Tensor | None, extra: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The LSTM update as a pure function (the form ``torch.compile`` fuses into one loop).
+
+    Args:
+        gates: (B, 4 hd, H, W) pre-activations i, f, o, g. c: (B, hd, H, W) previous cell state or None.
+        extra: (B, hd, H, W) added to the cell state (the non-local term) or None.
+
+    Returns:
+        (h, c), each (B, hd, H, W) float32.
+    """
+    hd = gates.shape[1] // 4
+    gates = gates.float()
+    i, f = torch.sigmoid(gates[:, :hd]), torch.sigmoid(gates[:, hd : 2 * hd])
+    o, g = torch.sigmoid(gates[:, 2 * hd : 3 * hd]), torch.tanh(gates[:, 3 * hd :])
+    c = i * g if c is None else f * c + i * g
+    if extra is not None:
+        c = c + extra
+    return o * torch.tanh(c), c
+
+
+class _Compiled:
+    """A function run through ``torch.compile``, falling back to the eager function for good on any failure.
+
+    ``torch.compile`` needs a working C++ compiler on the CPU and can fail when the graph is first
+    traced or compiled, i.e. at the first call; the fallback then warns once and keeps the result
+    correct. ``error`` holds the reason, ``None`` while compiling works.
+    """
+
+    def __init__(self, fn: Callable, backend: str | Callable = "inductor") -> None:
+        self.fn = fn
+        self.error: str | None = None
+        try:
+            self.compiled = torch.compile(fn, backend=backend, dynamic=False)
+        except Exception as exc:  # noqa: BLE001 - any failure means: run eagerly
+            self._fail(exc)
+
+    def _fail(self, exc: BaseException) -> None:
+        self.error = f"{type(exc).__name__}: {exc}"
+        self.compiled = None
+        warnings.warn(f"torch.compile unavailable, running eagerly ({self.error[:200]})", RuntimeWarning,
+                      stacklevel=3)
+
+    def __call__(self, *args):
+        if self.compiled is not None:
+            try:
+                return self.compiled(*args)
+            except Exception as exc:  # noqa: BLE001
+                self._fail(exc)
+        return self.fn(*args)
+
+
 class _CellState:
     """(h, c) of one cell, updated in place plane after plane. c in float32 (like :class:`ConvLSTMCell`)."""
 
@@ -101,11 +155,15 @@ class _CellState:
         self.h: torch.Tensor | None = None
         self.c: torch.Tensor | None = None
 
-    def update(self, gates: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
+    def update(self, gates: torch.Tensor, extra: torch.Tensor | None = None, fused: Callable | None = None):
         """Apply the LSTM update to the (B, 4 hd, H, W) pre-activations, in place; returns the new h.
 
-        ``extra`` is added to the cell state (the non-local term A(d) * B(t-1)).
+        ``extra`` is added to the cell state (the non-local term A(d) * B(t-1)). ``fused``: a compiled
+        :func:`lstm_pointwise` to use instead of the in-place eager update.
         """
+        if fused is not None:
+            self.h, self.c = fused(gates, self.c, extra)
+            return self.h
         hd = gates.shape[1] // 4
         gates = gates.float()
         gates[:, : 3 * hd].sigmoid_()
@@ -128,12 +186,23 @@ class FastSweep:
     Args:
         model: the network (in eval mode; its weights are read, never changed).
         channels_last: NHWC memory format for the recurrent part (False: the default NCHW; same maths).
+        compile: run the warping + cost maps and the LSTM pointwise updates through ``torch.compile``
+            (fused loops; compiling takes minutes on a small CPU, once per image size), falling back to
+            eager execution with a warning when it fails (see :attr:`compile_error`).
+        compile_backend: the ``torch.compile`` backend (tests pass a failing one to check the fallback).
         chunk_bytes: the most memory the warped source features of one chunk of planes may take; a block
             of s planes is warped in chunks of planes that fit (peak memory then stays bounded for
             large images and many sources; it never depends on D).
     """
 
-    def __init__(self, model: NR2Net, channels_last: bool = True, chunk_bytes: int = 512 * 2**20) -> None:
+    def __init__(
+        self,
+        model: NR2Net,
+        channels_last: bool = True,
+        chunk_bytes: int = 512 * 2**20,
+        compile: bool = False,
+        compile_backend: str | Callable = "inductor",
+    ) -> None:
         if chunk_bytes < 1:
             raise ValueError(f"chunk_bytes must be positive, got {chunk_bytes}")
         self.model = model
@@ -142,6 +211,23 @@ class FastSweep:
         self.channels_last = channels_last
         self.cells = [_FusedCell(c) for c in model.regularizer.cells]
         self.refresh()
+        self._warp_cost = _Compiled(self._warp_cost_eager, compile_backend) if compile else None
+        self._lstm = _Compiled(lstm_pointwise, compile_backend) if compile else None
+
+    @property
+    def compiled(self) -> bool:
+        """True while the compiled stages are in use (False: eager, by choice or after a fallback)."""
+        parts = (self._warp_cost, self._lstm)
+        return all(p is not None and p.error is None for p in parts)
+
+    @property
+    def compile_error(self) -> str | None:
+        """Why compiling failed (None when it works or was not asked for)."""
+        return next((p.error for p in (self._warp_cost, self._lstm) if p is not None and p.error), None)
+
+    def _warp_cost_eager(self, ref_feat, src_feats, src_P_ref, depths, H: int, W: int) -> torch.Tensor:
+        B, N = src_feats.shape[:2]
+        return self.cost(ref_feat, self.warp(src_feats, src_P_ref, depths, (H, W)), B, N)
 
     def refresh(self) -> None:
         """Rebuild the fused weights from the model's current parameters."""
@@ -170,7 +256,7 @@ class FastSweep:
             size: (H, W) of the references.
 
         Returns:
-            (B N P, C, H, W) warped features (channels-last when enabled); zero outside the sources.
+            (B, N, C, P, H, W) warped features (NCHW memory); zero outside the sources.
         """
         sizes = check_shapes([(src_feats, "B N C Hs Ws", "src_feats"), (src_P_ref, "B N 4 4", "src_P_ref"),
                               (depths, "B P", "depths")])
@@ -186,28 +272,29 @@ class FastSweep:
         uv = torch.where(valid, xyz[:, :2] / z.clamp(min=1e-6), torch.full_like(xyz[:, :2], -1e6))
         uv = uv.permute(0, 2, 3, 1).reshape(B * N, P * H, W, 2)
         grid_n = normalise_uv(uv, src_feats.shape[-2], src_feats.shape[-1])
-        flat = src_feats.float().reshape(B * N, C, *src_feats.shape[-2:])
-        warped = F.grid_sample(self._fmt(flat), grid_n, mode="bilinear", padding_mode="zeros", align_corners=True)
-        # (BN, C, P*H, W) -> (BNP, C, H, W): a view in channels-last (memory b, p, h, w, c).
-        if self.channels_last:
-            return warped.permute(0, 2, 3, 1).reshape(B * N * P, H, W, C).permute(0, 3, 1, 2)
-        return warped.view(B * N, C, P, H, W).transpose(1, 2).reshape(B * N * P, C, H, W)
+        flat = src_feats.float().reshape(B * N, C, *src_feats.shape[-2:]).contiguous()
+        # NCHW sampling (measured: faster than from NHWC features, which is also slower on smooth grids).
+        warped = F.grid_sample(flat, grid_n, mode="bilinear", padding_mode="zeros", align_corners=True)
+        return warped.view(B, N, C, P, H, W)
 
     def cost(self, ref_feat: torch.Tensor, warped: torch.Tensor, B: int, N: int) -> torch.Tensor:
-        """Negated view-weighted cost maps -C(d) of a block, (B P, C, H, W), from (B N P, C, H, W) warped features."""
-        P = warped.shape[0] // (B * N)
-        C, H, W = warped.shape[1:]
+        """Negated view-weighted cost maps -C(d) of a block, (B P, C, H, W), from (B, N, C, P, H, W) warped features."""
+        P = warped.shape[3]
+        C, H, W = warped.shape[2], warped.shape[4], warped.shape[5]
         ref = ref_feat.float().unsqueeze(1)  # (B, 1, C, H, W)
-        sq = warped.view(B, N, P, C, H, W) if not self.channels_last else _as6(warped, B, N, P)
-        for n in range(N):  # in place, one source at a time: a broadcast over (N, P) is far slower
-            sq[:, n].sub_(ref).square_()
-        flat = sq.view(B * N * P, C, H, W) if not self.channels_last else _as4(sq)
-        weight = self._view_weight(flat)  # (BNP, 1, H, W)
+        # The squared differences go straight into the (B, N, P) batch layout of the view-weight network
+        # (channels-last when enabled): the subtraction does the layout change in the same pass.
+        sq = torch.empty(B * N * P, C, H, W, device=warped.device, dtype=torch.float32)
+        sq = self._fmt(sq)
+        sq6 = sq.view(B, N, P, C, H, W) if not self.channels_last else _as6(sq, B, N, P)
+        for n in range(N):
+            torch.sub(warped[:, n].transpose(1, 2), ref, out=sq6[:, n])
+        sq.square_()
+        weight = self._view_weight(sq)  # (BNP, 1, H, W)
         weight = (weight.view(B, N, P, 1, H, W) if not self.channels_last else _as6(weight, B, N, P)).add_(1.0)
-        terms = sq.mul_(weight)
-        total = terms[:, 0].clone()
+        total = sq6[:, 0].mul(weight[:, 0])
         for n in range(1, N):
-            total.add_(terms[:, n])
+            total.addcmul_(sq6[:, n], weight[:, n])
         total = total.div_(N).neg_()  # (B, P, C, H, W)
         return total.view(B * P, C, H, W) if not self.channels_last else _as4(total)
 
@@ -261,11 +348,17 @@ class FastSweep:
             chunk = max(1, min(P, self.chunk_bytes // max(1, B * N * C * H * W * 4)))
             x = None
             for c0 in range(0, P, chunk):
-                with sections("warping"):
-                    warped = self.warp(src_feats, src_P_ref, block[:, c0 : c0 + chunk], (H, W))
+                planes = block[:, c0 : c0 + chunk]
+                if self._warp_cost is not None:
+                    with sections("warping + cost map (compiled)"):
+                        part = self._fmt(self._warp_cost(ref_feat, src_feats, src_P_ref, planes, H, W))
+                else:
+                    with sections("warping"):
+                        warped = self.warp(src_feats, src_P_ref, planes, (H, W))
+                    with sections("cost map + view weights"):
+                        part = self.cost(ref_feat, warped, B, N)  # (B p, C, H, W)
+                        del warped
                 with sections("cost map + view weights"):
-                    part = self.cost(ref_feat, warped, B, N)  # (B p, C, H, W)
-                    del warped
                     if chunk >= P:
                         x = part
                     else:
@@ -356,7 +449,7 @@ class FastSweep:
             else:
                 g = g.clone()
             e = extra(0, x0g[:, 4 * hd0 :], None) if cells[0].cell.non_local else None
-            h0 = st.update(g, e)
+            h0 = st.update(g, e, self._lstm)
         outs = [h0]
         with sections("U-Net glue (pool, upsample, head)"):
             x1 = F.max_pool2d(h0, 2)
@@ -376,7 +469,7 @@ class FastSweep:
                 st = states[k]
                 g = cells[k].gates(x_in, st.h)
                 e = extra(k, None, x_in) if cells[k].cell.non_local else None
-                outs.append(st.update(g, e))
+                outs.append(st.update(g, e, self._lstm))
         with sections("U-Net glue (pool, upsample, head)"):
             logit = reg.head(outs[4])
         return logit[:, 0].float(), outs[4]
