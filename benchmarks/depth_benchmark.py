@@ -502,9 +502,9 @@ def render() -> str:
                       "(flat: the probability volume is never stored).", ""]
     lines += [
         "## Reduced precision (bf16 autocast on CPU; fp16/bf16 on CUDA)", "",
-        "bf16/fp16 run the reference engine (the fast engine is fp32; under autocast its different rounding",
-        "points left the stated tolerance below). Stated tolerance against fp32, checked with the shipped",
-        "model by `tests/test_shipped_model.py::test_bf16_depth_stays_within_the_stated_tolerance_of_fp32`:",
+        "The fast engine also runs bf16/fp16 autocast (its warping coordinates stay fp32). Stated tolerance",
+        "against fp32, checked with the shipped model by",
+        "`tests/test_shipped_model.py::test_bf16_depth_stays_within_the_stated_tolerance_of_fp32`:",
         "confidence within 0.02 everywhere, median relative depth difference below 0.1 %, at least 75 % of",
         "the pixels within 1 % (the others are pixels whose two best planes are nearly tied and flip), and",
         "the mean relative error against the ground truth within 5 % of the fp32 one (+ 0.01).", ""]

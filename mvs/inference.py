@@ -206,9 +206,8 @@ class InferenceOptions:
         confidence: "max" (the paper's: probability of the winning plane) or "mass" (probability mass of
             the winner and its ``confidence_radius`` neighbours on each side, as MVSNet).
         confidence_radius: neighbours on each side counted by ``confidence="mass"``.
-        engine: "fast" (:class:`mvs.model.fast_sweep.FastSweep`, the default; used in fp32) or "reference"
+        engine: "fast" (:class:`mvs.model.fast_sweep.FastSweep`, the default) or "reference"
             (:meth:`NR2Net.sweep`, the training path); the same maths, equal within float rounding.
-            bf16/fp16 always run the reference engine.
         channels_last: NHWC memory format in the fast engine (faster on CPUs; same maths).
         compile: ``torch.compile`` the fast engine's warping + cost maps and LSTM updates (needs a C++
             compiler on the CPU; compiling takes minutes per image size on a small CPU; falls back to
@@ -273,10 +272,7 @@ class DepthEstimator:
         self.precision = resolve_precision(self.options.precision, self.device)
         self.model = model.to(self.device).eval()
         self.sweep = self.options.sweep if self.options.sweep is not None else model.cfg.sweep
-        # The fast engine is for fp32. Under bf16/fp16 autocast its different (fewer) rounding points move
-        # the result further from fp32 than the stated tolerance of the reduced-precision mode
-        # (tests/test_shipped_model.py), so reduced precision keeps the reference engine.
-        fast = self.options.engine == "fast" and self.precision == "fp32"
+        fast = self.options.engine == "fast"
         self._fast = FastSweep(self.model, self.options.channels_last, compile=self.options.compile) if fast else None
         self._images: dict[int, np.ndarray] = {}
         self._cameras: dict[int, Camera] = {}

@@ -135,7 +135,7 @@ def test_compiled_stages_fall_back_to_eager_when_compiling_fails() -> None:
     model = build_model(NR2Config(block_size=4)).eval()
     ref, src, T, depths = _inputs(B=1, D=6)
     expected = _fast(FastSweep(model), ref, src, T, depths)
-    fs = FastSweep(model, compile=True, compile_backend=_failing_backend)
+    fs = FastSweep(model, compile=True, compile_backend=_failing_backend, compile_lstm=True)
     with pytest.warns(RuntimeWarning, match="torch.compile unavailable"):
         got = _fast(fs, ref, src, T, depths)
     assert torch.allclose(got, expected, atol=ATOL)
@@ -149,7 +149,7 @@ def test_compiled_stages_trace_and_give_the_same_logits() -> None:
     model = build_model(NR2Config(block_size=4)).eval()
     ref, src, T, depths = _inputs(B=1, D=6)
     expected = _fast(FastSweep(model), ref, src, T, depths)
-    fs = FastSweep(model, compile=True, compile_backend="eager")
+    fs = FastSweep(model, compile=True, compile_backend="eager", compile_lstm=True)
     got = _fast(fs, ref, src, T, depths)
     assert fs.compiled and fs.compile_error is None
     assert torch.allclose(got, expected, atol=ATOL)
@@ -223,9 +223,21 @@ def test_views_of_different_sizes_use_the_reference_engine() -> None:
     assert np.allclose(a.depth, b.depth, rtol=1e-5)
 
 
-def test_reduced_precision_keeps_the_reference_engine() -> None:
+def test_fast_engine_in_bf16_stays_as_close_to_fp32_as_the_reference_engine() -> None:
+    # Under autocast the warping coordinates must stay fp32 (a bf16 grid moves samples by a pixel).
+    torch.manual_seed(11)
     model = build_model(NR2Config(block_size=4)).eval()
-    est = DepthEstimator(model, InferenceOptions(precision="bf16", device="cpu"))
-    assert est._fast is None
+    fp32, _ = _estimators(model)
+    results = {}
+    for engine in ("reference", "fast"):
+        est = DepthEstimator(model, InferenceOptions(num_depth=13, num_src=2, precision="bf16", device="cpu",
+                                                     engine=engine))
+        assert (est._fast is not None) == (engine == "fast")
+        for v in range(5):
+            est.add_view(v, fp32._images[v], fp32.camera(v))
+        results[engine] = est.estimate(0, [1, 2])
+    base = fp32.estimate(0, [1, 2])
+    errs = {e: np.median(np.abs(r.depth - base.depth) / base.depth) for e, r in results.items()}
+    assert errs["fast"] < 2 * errs["reference"] + 1e-3, errs
     with pytest.raises(ConfigError, match="engine"):
         InferenceOptions(engine="turbo")

@@ -20,7 +20,7 @@ def test_gpu_check_dry_run_writes_its_results(tmp_path: Path) -> None:
     assert report["device"] == "cpu" and report["size"] == "64x48" and report["D"] == 16 and report["views"] == 3
     assert [r["precision"] for r in report["rows"]] == ["fp32", "bf16"]
     fp32, bf16 = report["rows"]
-    assert fp32["fast_engine"] and not bf16["fast_engine"]
+    assert fp32["fast_engine"] and bf16["fast_engine"] and bf16["engine_precision"] == "bf16"
     for r in report["rows"]:
         assert r["seconds"] > 0 and r["peak_gb"] > 0 and 0 <= r["abs_rel"] < 10
     assert "x paper's 16.65 s" in (tmp_path / "gpu_benchmark.md").read_text()

@@ -190,6 +190,7 @@ class FastSweep:
             (fused loops; compiling takes minutes on a small CPU, once per image size), falling back to
             eager execution with a warning when it fails (see :attr:`compile_error`).
         compile_backend: the ``torch.compile`` backend (tests pass a failing one to check the fallback).
+        compile_lstm: with ``compile``, also compile the pointwise LSTM updates (:func:`lstm_pointwise`).
         chunk_bytes: the most memory the warped source features of one chunk of planes may take; a block
             of s planes is warped in chunks of planes that fit (peak memory then stays bounded for
             large images and many sources; it never depends on D).
@@ -202,6 +203,7 @@ class FastSweep:
         chunk_bytes: int = 512 * 2**20,
         compile: bool = False,
         compile_backend: str | Callable = "inductor",
+        compile_lstm: bool = False,
     ) -> None:
         if chunk_bytes < 1:
             raise ValueError(f"chunk_bytes must be positive, got {chunk_bytes}")
@@ -212,13 +214,15 @@ class FastSweep:
         self.cells = [_FusedCell(c) for c in model.regularizer.cells]
         self.refresh()
         self._warp_cost = _Compiled(self._warp_cost_eager, compile_backend) if compile else None
-        self._lstm = _Compiled(lstm_pointwise, compile_backend) if compile else None
+        # The LSTM updates stay eager unless asked for: compiled per cell shape they hit dynamo's
+        # recompile limit and were measured slower (docs/benchmarks.md).
+        self._lstm = _Compiled(lstm_pointwise, compile_backend) if compile and compile_lstm else None
 
     @property
     def compiled(self) -> bool:
         """True while the compiled stages are in use (False: eager, by choice or after a fallback)."""
-        parts = (self._warp_cost, self._lstm)
-        return all(p is not None and p.error is None for p in parts)
+        parts = [p for p in (self._warp_cost, self._lstm) if p is not None]
+        return bool(parts) and all(p.error is None for p in parts)
 
     @property
     def compile_error(self) -> str | None:
@@ -262,6 +266,10 @@ class FastSweep:
                               (depths, "B P", "depths")])
         B, N, C, P = sizes["B"], sizes["N"], sizes["C"], sizes["P"]
         H, W = size
+        with torch.autocast(device_type=src_feats.device.type, enabled=False):  # coordinates need fp32
+            return self._warp_fp32(src_feats, src_P_ref, depths, B, N, C, P, H, W)
+
+    def _warp_fp32(self, src_feats, src_P_ref, depths, B: int, N: int, C: int, P: int, H: int, W: int):
         T = src_P_ref.float().reshape(B * N, 4, 4)
         grid = pixel_grid(H, W, src_feats.device, T.dtype)  # (3, HW)
         rot = T[:, :3, :3] @ grid  # (BN, 3, HW)
