@@ -24,6 +24,7 @@ import json
 import os
 import platform
 import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -194,11 +195,15 @@ def run_view(spec: dict) -> dict:
         clock.counter.__enter__()
     before = rss_mib()
     t0, w0 = time.process_time(), time.perf_counter()
-    if profiled and engine == "new":
+    refs = spec.get("refs", 1)
+    if refs > 1:  # several references through one sweep: each with the other views as its sources
+        ids = list(range(spec["views"]))
+        result = est.estimate_many(ids[:refs], [[s for s in ids if s != r] for r in ids[:refs]])[0]
+    elif profiled and engine == "new":
         result = est.estimate_many([0], [srcs], sections)[0]
     else:
         result = est.estimate(0, srcs)
-    cpu, wall = time.process_time() - t0, time.perf_counter() - w0
+    cpu, wall = (time.process_time() - t0) / refs, (time.perf_counter() - w0) / refs
     if clock.counter is not None:
         clock.counter.__exit__(None, None, None)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -249,6 +254,28 @@ def run_peak(spec: dict) -> dict:
 # ---------------------------------------------------------------- the driver
 
 
+@contextlib.contextmanager
+def paused(pid_file: Path | None):
+    """SIGSTOP the process whose pid is in ``pid_file`` (a background job sharing the cores) for the block."""
+    import signal
+
+    pid = None
+    if pid_file is not None and pid_file.exists():
+        with contextlib.suppress(ValueError):
+            pid = int(pid_file.read_text().split()[0])
+    if pid is not None:
+        try:
+            os.kill(pid, signal.SIGSTOP)
+        except OSError:
+            pid = None
+    try:
+        yield
+    finally:
+        if pid is not None:
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGCONT)
+
+
 def sub(spec: dict, base: Path | None) -> dict:
     env = dict(os.environ)
     if spec.get("engine") == "base":
@@ -277,6 +304,12 @@ def do_profile(args) -> dict:
         tiny = sub({**common, "engine": engine, "width": 16, "height": 16, "profile": False}, args.base)
         out[engine + "_tiny_plane_ms"] = 1e3 * tiny["cpu_seconds"] / args.profile_planes
         print(f"profile {engine}: {out[engine]['cpu_seconds']:.1f} s CPU for {args.profile_planes} planes", flush=True)
+    # Several reference views through one sweep (the same FLOPs per view; fewer, larger kernel calls).
+    for refs in (1, 2):
+        res = sub({**common, "engine": "new", "refs": refs, "profile": False}, args.base)
+        out[f"new_refs{refs}_ms_per_plane"] = 1e3 * res["cpu_seconds"] / args.profile_planes
+    print(f"profile batching: {out['new_refs1_ms_per_plane']:.0f} vs {out['new_refs2_ms_per_plane']:.0f} ms/plane/view",
+          flush=True)
     if args.compiled:
         res = sub({**common, "engine": "new", "compile": True, "profile": False}, args.base)
         out["new_compiled"] = {"ms_per_plane": 1e3 * res["cpu_seconds"] / args.profile_planes,
@@ -291,13 +324,16 @@ def do_compare(args) -> dict:
     common = {"width": 320, "height": 256, "views": args.views, "threads": args.threads, "synthetic": True,
               "checkpoint": str(CHECKPOINT), "num_depth": args.compare_depth}
     runs = []
+    partial = DATA / "compare_runs.json"
     for rep in range(args.reps):
-        for engine in ("base", "new"):
-            res = sub({**common, "engine": engine, "save": str(tmp / f"{engine}{rep}.npz")}, args.base)
-            res.update(engine=engine, rep=rep)
-            runs.append(res)
-            print(f"compare {engine} #{rep}: {res['seconds']:.1f} s wall, {res['cpu_seconds']:.1f} s CPU, "
-                  f"load {res['loadavg'][0]:.1f}", flush=True)
+        with paused(args.pause_pid_file):  # one A B pair per pause of the background work
+            for engine in ("base", "new"):
+                res = sub({**common, "engine": engine, "save": str(tmp / f"{engine}{rep}.npz")}, args.base)
+                res.update(engine=engine, rep=rep)
+                runs.append(res)
+                partial.write_text(json.dumps(runs, indent=1) + "\n")
+                print(f"compare {engine} #{rep}: {res['seconds']:.1f} s wall, {res['cpu_seconds']:.1f} s CPU, "
+                      f"load {res['loadavg'][0]:.1f}", flush=True)
     import numpy as np
 
     from mvs.evaluation import depth_scores
@@ -322,7 +358,7 @@ def do_scale(args) -> dict:
     rows = []
     for w, h in SCALE_SIZES:
         for d in SCALE_DEPTHS:
-            full = w * h <= 160 * 128 or (w * h <= 320 * 256 and d <= 64)
+            full = (w * h <= 160 * 128 and d != 256) or (w * h <= 320 * 256 and d <= 64)
             planes = d if full else args.scale_planes
             res = sub({"width": w, "height": h, "views": args.views, "threads": args.threads, "engine": "new",
                        "checkpoint": str(CHECKPOINT), "num_depth": planes}, None)
@@ -404,9 +440,8 @@ def render() -> str:
                          f"{r['loadavg'][0]:.1f} | {r['peak_mib']:.0f} |")
         med = {}
         for e in ("base", "new"):
-            cpus = sorted(r["cpu_seconds"] for r in runs if r["engine"] == e)
-            walls = sorted(r["seconds"] for r in runs if r["engine"] == e)
-            med[e] = (cpus[len(cpus) // 2], walls[len(walls) // 2])
+            med[e] = (statistics.median(r["cpu_seconds"] for r in runs if r["engine"] == e),
+                      statistics.median(r["seconds"] for r in runs if r["engine"] == e))
         pairs = zip([r for r in runs if r["engine"] == "base"], [r for r in runs if r["engine"] == "new"], strict=True)
         ratios = [a["cpu_seconds"] / b["cpu_seconds"] for a, b in pairs]
         ag, q = cmp["agreement"], cmp["quality"]
@@ -420,9 +455,10 @@ def render() -> str:
                   f"confidence difference max {ag['max_abs_confidence']:.1e}. Against the ground truth: abs_rel "
                   f"{q['base']['abs_rel']:.4f} (baseline) vs {q['new']['abs_rel']:.4f} (new), within 1 %: "
                   f"{q['base']['within_1']:.4f} vs {q['new']['within_1']:.4f}. Stated tolerance (tested by "
-                  "`tests/test_fast_sweep.py`): logits within 1e-4 of the reference engine on random-weight "
-                  "models, depth within 1e-5 relative except at pixels whose two best planes are tied to float "
-                  "rounding.", ""]
+                  "`tests/test_fast_sweep.py`): logits within 1e-5 of the reference engine on random-weight "
+                  "models, depth within 1e-5 relative; on the shipped model here, all but a few pixels agree "
+                  "within 1e-4, the others are pixels whose two best planes tie within float rounding (the "
+                  "confidence differs by at most the figure above) and so pick the other plane.", ""]
     if prof:
         m = prof["machine"]
         pk = prof["peak"]
@@ -475,6 +511,10 @@ def render() -> str:
                   "at most "
                   f"{tot['base'] / (1e3 * allf['new'] / pk['matmul_gflops']):.1f}x faster than the baseline's "
                   f"{tot['base']:.0f} ms per plane on this machine.", ""]
+    if prof and "new_refs2_ms_per_plane" in prof:
+        lines += [f"Batching references: one reference per sweep {prof['new_refs1_ms_per_plane']:.1f} ms per plane, "
+                  "two "
+                  f"references through one sweep {prof['new_refs2_ms_per_plane']:.1f} ms per plane and view (CPU).", ""]
     if prof and "new_compiled" in prof:
         c = prof["new_compiled"]
         lines += [f"With `InferenceOptions(compile=True)` (torch.compile, inductor, of the warping + cost maps and "
@@ -500,6 +540,9 @@ def render() -> str:
             lo, hi = min(r["peak_mib"] for r in fulls), max(r["peak_mib"] for r in fulls)
             lines += [f"Peak memory against D, full runs at 160x128: {lo:.0f} to {hi:.0f} MiB for D = 64 to 512 "
                       "(flat: the probability volume is never stored).", ""]
+    levers = DATA / "levers.md"  # the levers tried and their stage measurements (written by hand)
+    if levers.exists():
+        lines += levers.read_text().rstrip("\n").split("\n") + [""]
     lines += [
         "## Reduced precision (bf16 autocast on CPU; fp16/bf16 on CUDA)", "",
         "The fast engine also runs bf16/fp16 autocast (its warping coordinates stay fp32). Stated tolerance",
@@ -524,6 +567,8 @@ def main() -> None:
     ap.add_argument("--compare-depth", type=int, default=192)
     ap.add_argument("--profile-planes", type=int, default=16)
     ap.add_argument("--compiled", action="store_true", help="--profile also times InferenceOptions(compile=True)")
+    ap.add_argument("--pause-pid-file", type=Path, default=None,
+                    help="pause the process of this pid file (SIGSTOP/SIGCONT) during each A B pair and each mode")
     ap.add_argument("--scale-planes", type=int, default=16, help="planes timed per prefix row of --scale")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -535,7 +580,9 @@ def main() -> None:
     for flag, fn, name in ((args.profile, do_profile, "profile"), (args.compare, do_compare, "compare"),
                            (args.scale, do_scale, "scale")):
         if flag:
-            (DATA / f"{name}.json").write_text(json.dumps(fn(args), indent=1) + "\n")
+            with contextlib.nullcontext() if name == "compare" else paused(args.pause_pid_file):
+                result = fn(args)
+            (DATA / f"{name}.json").write_text(json.dumps(result, indent=1) + "\n")
     scale = DATA / "scale.json"
     if scale.exists():
         _svg_plot(json.loads(scale.read_text())["rows"], ROOT / "docs" / "images" / "benchmark_scale.svg")
