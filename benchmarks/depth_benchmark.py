@@ -484,7 +484,8 @@ def render() -> str:
             gf = []
             for e, v in zip(("base", "new"), vals, strict=True):
                 fl = prof[e + "_flops"].get(name, 0) / 8  # counted over 8 planes
-                gf.append(f"{fl / (v / 1e3) / 1e9:.0f}" if fl and v and name != "feature net (per view)" else "")
+                rate = fl / (v / 1e3) / 1e9 if v else 0.0
+                gf.append(f"{rate:.0f}" if rate >= 1 and name != "feature net (per view)" else "")
             lines.append(f"| {name} | {vals[0]:.1f} | {vals[1]:.1f} | {gf[0]} | {gf[1]} |")
         tot = {e: 1e3 * prof[e]["cpu_seconds"] / n for e in ("base", "new")}
         named = {e: sum(1e3 * prof[e]["sections"].get(s, 0.0) / n for s in PROFILE_SECTIONS[1:]) for e in tot}
