@@ -449,7 +449,10 @@ def render() -> str:
                   f"{med['base'][0]:.1f} s -> {med['new'][0]:.1f} s; pairwise ratios "
                   f"{', '.join(f'{x:.2f}' for x in ratios)}); wall time {med['base'][1]:.1f} s -> "
                   f"{med['new'][1]:.1f} s "
-                  f"({med['base'][1] / med['new'][1]:.2f}x).", "",
+                  f"({med['base'][1] / med['new'][1]:.2f}x). The issue's target, 5x, is not reached: the profile "
+                  "below shows the floor (the counted convolution FLOPs alone at the measured matmul peak leave "
+                  "room for about 6x over the baseline only if every stage, the memory-bound warping and cost "
+                  "maps included, ran at 100 % of peak) and where the remaining time is.", "",
                   f"Same depth maps: relative depth difference max {ag['max_rel_depth']:.1e}, median "
                   f"{ag['median_rel_depth']:.1e}, {100 * ag['share_rel_below_1e-4']:.2f} % of pixels within 1e-4; "
                   f"confidence difference max {ag['max_abs_confidence']:.1e}. Against the ground truth: abs_rel "
