@@ -21,10 +21,13 @@ from mvs.errors import ConfigError
 from mvs.geometry import inverse_depth_hypotheses, relative_projection
 from mvs.io.cams import Camera
 from mvs.model.config import SWEEPS
+from mvs.model.fast_sweep import FastSweep, Sections
 from mvs.model.features import standardize_images
 from mvs.model.nr2net import NR2Net
 
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+CONFIDENCES = ("max", "mass")
+ENGINES = ("fast", "reference")
 
 
 class OnlineWTA:
@@ -33,25 +36,31 @@ class OnlineWTA:
     Feed planes in order with :meth:`update`; :meth:`result` gives the winning plane, the max
     probability ``exp(max - logsumexp)``, the log-sum-exp and a refined fractional plane index: the
     probability-weighted mean index over the winner and its ``radius`` neighbours on each side.
+    With ``mass_radius`` set, :meth:`mass` gives the probability mass of the winner and its
+    ``mass_radius`` neighbours on each side (MVSNet's confidence), from the same single pass.
     """
 
-    def __init__(self, radius: int = 1) -> None:
+    def __init__(self, radius: int = 1, mass_radius: int | None = None) -> None:
         if radius < 0:
             raise ConfigError(f"refinement radius must be >= 0, got {radius}")
+        if mass_radius is not None and mass_radius < 0:
+            raise ConfigError(f"confidence mass radius must be >= 0, got {mass_radius}")
         self.radius = radius
+        self.mass_radius = mass_radius
+        self._r = max(radius, mass_radius or 0)  # radius of the kept window of logits
         self.count = 0
         self.max: torch.Tensor | None = None
         self.index: torch.Tensor | None = None
         self.lse: torch.Tensor | None = None
-        self.window: torch.Tensor | None = None  # (B, 2r+1, H, W) logits around the winner
-        self.history: list[torch.Tensor] = []  # the last r logits
+        self.window: torch.Tensor | None = None  # (B, 2R+1, H, W) logits around the winner
+        self.history: list[torch.Tensor] = []  # the last R logits
 
     def update(self, logit: torch.Tensor) -> None:
         """Consume the next plane's logits, (B, H, W)."""
         check_shape(logit, "B H W", "logit")
         logit = logit.float()
         k = self.count
-        r = self.radius
+        r = self._r
         if self.max is None:
             self.max = logit.clone()
             self.index = torch.zeros_like(logit, dtype=torch.long)
@@ -81,6 +90,11 @@ class OnlineWTA:
                 self.history.pop(0)
         self.count += 1
 
+    def _window_prob(self, radius: int) -> torch.Tensor:
+        """(B, 2 radius + 1, H, W) probabilities of the winner's neighbours (0 where absent)."""
+        R = self._r
+        return torch.exp(self.window[:, R - radius : R + radius + 1] - self.lse.unsqueeze(1))
+
     def result(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(index (B,H,W) long, max probability (B,H,W), log-sum-exp (B,H,W), refined index (B,H,W) float)."""
         if self.max is None:
@@ -89,10 +103,18 @@ class OnlineWTA:
         r = self.radius
         if r == 0:
             return self.index, conf, self.lse, self.index.float()
-        prob = torch.exp(self.window - self.lse.unsqueeze(1))  # exp(-inf) = 0 for absent neighbours
+        prob = self._window_prob(r)  # exp(-inf) = 0 for absent neighbours
         offsets = torch.arange(-r, r + 1, device=prob.device, dtype=prob.dtype).view(1, -1, 1, 1)
         frac = (prob * offsets).sum(1) / prob.sum(1).clamp(min=1e-12)
         return self.index, conf, self.lse, self.index.float() + frac
+
+    def mass(self) -> torch.Tensor:
+        """(B, H, W) probability mass of the winner and its ``mass_radius`` neighbours on each side."""
+        if self.mass_radius is None:
+            raise ValueError("OnlineWTA.mass() needs mass_radius set at construction")
+        if self.max is None:
+            raise ValueError("OnlineWTA.mass() before any update()")
+        return self._window_prob(self.mass_radius).sum(1).clamp(max=1.0)
 
 
 def sweep_hypotheses(depth_min: torch.Tensor, depth_max: torch.Tensor, num_depth: int, sweep: str) -> torch.Tensor:
@@ -181,6 +203,15 @@ class InferenceOptions:
         device: "auto", "cpu", "cuda", "cuda:1", ...
         sweep: "forward" (near to far; the paper at test time), "backward", or None for the model config's.
         refine_radius: neighbours on each side for the sub-plane refinement (0 disables it).
+        confidence: "max" (the paper's: probability of the winning plane) or "mass" (probability mass of
+            the winner and its ``confidence_radius`` neighbours on each side, as MVSNet).
+        confidence_radius: neighbours on each side counted by ``confidence="mass"``.
+        engine: "fast" (:class:`mvs.model.fast_sweep.FastSweep`, the default) or "reference"
+            (:meth:`NR2Net.sweep`, the training path); the same maths, equal within float rounding.
+        channels_last: NHWC memory format in the fast engine (faster on CPUs; same maths).
+        compile: ``torch.compile`` the fast engine's warping + cost maps and LSTM updates (needs a C++
+            compiler on the CPU; compiling takes minutes per image size on a small CPU; falls back to
+            eager execution with a warning when it fails).
     """
 
     num_depth: int = 256
@@ -189,6 +220,11 @@ class InferenceOptions:
     device: str = "auto"
     sweep: str | None = None
     refine_radius: int = 1
+    confidence: str = "max"
+    confidence_radius: int = 2
+    engine: str = "fast"
+    channels_last: bool = True
+    compile: bool = False
 
     def __post_init__(self) -> None:
         if self.num_depth < 2:
@@ -199,6 +235,14 @@ class InferenceOptions:
             raise ConfigError(f"sweep must be one of {SWEEPS}, got {self.sweep!r}")
         if self.precision not in PRECISIONS:
             raise ConfigError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.confidence not in CONFIDENCES:
+            raise ConfigError(f"confidence must be one of {CONFIDENCES}, got {self.confidence!r}")
+        if self.confidence_radius < 0:
+            raise ConfigError(f"confidence_radius must be >= 0, got {self.confidence_radius}")
+        if self.refine_radius < 0:
+            raise ConfigError(f"refine_radius must be >= 0, got {self.refine_radius}")
+        if self.engine not in ENGINES:
+            raise ConfigError(f"engine must be one of {ENGINES}, got {self.engine!r}")
 
 
 @dataclass
@@ -206,7 +250,8 @@ class DepthResult:
     """One view's output.
 
     Attributes:
-        depth: (H, W) float32 metric depth. confidence: (H, W) float32 max probability.
+        depth: (H, W) float32 metric depth. confidence: (H, W) float32 max probability, or the
+            probability mass around the winner with ``InferenceOptions.confidence="mass"``.
         seconds: wall time of the view (excluding the shared feature extraction of other views).
     """
 
@@ -227,6 +272,8 @@ class DepthEstimator:
         self.precision = resolve_precision(self.options.precision, self.device)
         self.model = model.to(self.device).eval()
         self.sweep = self.options.sweep if self.options.sweep is not None else model.cfg.sweep
+        fast = self.options.engine == "fast"
+        self._fast = FastSweep(self.model, self.options.channels_last, compile=self.options.compile) if fast else None
         self._images: dict[int, np.ndarray] = {}
         self._cameras: dict[int, Camera] = {}
         self._features: dict[int, torch.Tensor] = {}
@@ -279,22 +326,84 @@ class DepthEstimator:
 
     def estimate(self, ref_id: int, src_ids: Sequence[int]) -> DepthResult:
         """Depth and confidence of one reference view from the given source views."""
-        if not src_ids:
-            raise ConfigError(f"view {ref_id}: at least one source view is needed")
-        start = time.perf_counter()
-        src_ids = list(src_ids)[: self.options.num_src]
-        wta = OnlineWTA(self.options.refine_radius)
-        for _, logit in self.stream(ref_id, src_ids):
-            wta.update(logit)
+        return self.estimate_many([ref_id], [src_ids])[0]
+
+    def estimate_many(
+        self, ref_ids: Sequence[int], src_ids: Sequence[Sequence[int]], sections: Sections | None = None
+    ) -> list[DepthResult]:
+        """Depth and confidence of several reference views, swept together as one batch.
+
+        With the fast engine the references go through one sweep when they have the same size and the
+        same number of sources (else one after the other); the result of each is the one
+        :meth:`estimate` gives it alone, within float rounding. ``seconds`` of each is the batch's wall
+        time divided by its size. ``sections`` is a profiling hook (see :data:`mvs.model.fast_sweep.Sections`).
+        """
+        if len(ref_ids) != len(src_ids):
+            raise ConfigError(f"{len(ref_ids)} reference views but {len(src_ids)} source lists")
+        lists = []
+        for ref_id, srcs in zip(ref_ids, src_ids, strict=True):
+            if not srcs:
+                raise ConfigError(f"view {ref_id}: at least one source view is needed")
+            lists.append(list(srcs)[: self.options.num_src])
+        if not ref_ids:
+            return []
+        # One batch needs one reference size, one number of sources and one source size.
+        layout = {(self._images[r].shape, len(srcs)) for r, srcs in zip(ref_ids, lists, strict=True)}
+        src_shapes = {self._images[v].shape for srcs in lists for v in srcs}
+        if self._fast is None or len(layout) > 1 or len(src_shapes) > 1:
+            if self._fast is not None and len(src_shapes) == 1:
+                return [self.estimate_many([r], [s], sections)[0] for r, s in zip(ref_ids, lists, strict=True)]
+            return [self._estimate_reference(r, s) for r, s in zip(ref_ids, lists, strict=True)]
+        return self._estimate_fast(list(ref_ids), lists, sections)
+
+    def _wta(self) -> OnlineWTA:
+        mass = self.options.confidence == "mass"
+        return OnlineWTA(self.options.refine_radius, self.options.confidence_radius if mass else None)
+
+    def _finish(self, wta: OnlineWTA, depths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(depth (B, H, W), confidence (B, H, W)) from a fed winner-take-all and the (B, D) planes."""
         _, conf, _, refined = wta.result()
-        depth = index_to_depth(refined, self.hypotheses(ref_id))
+        if self.options.confidence == "mass":
+            conf = wta.mass()
+        depth = index_to_depth(refined, depths)
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
+        return depth, conf
+
+    def _estimate_reference(self, ref_id: int, src_ids: list[int]) -> DepthResult:
+        start = time.perf_counter()
+        wta = self._wta()
+        for _, logit in self.stream(ref_id, src_ids):
+            wta.update(logit)
+        depth, conf = self._finish(wta, self.hypotheses(ref_id))
         return DepthResult(
             depth=depth[0].cpu().numpy().astype(np.float32),
             confidence=conf[0].float().cpu().numpy().astype(np.float32),
             seconds=time.perf_counter() - start,
         )
+
+    def _estimate_fast(
+        self, ref_ids: list[int], src_ids: list[list[int]], sections: Sections | None
+    ) -> list[DepthResult]:
+        start = time.perf_counter()
+        depths = torch.cat([self.hypotheses(r) for r in ref_ids])  # (B, D)
+        transforms = torch.stack([
+            torch.stack([torch.from_numpy(relative_projection(self._cameras[s], self._cameras[r])).float()
+                         for s in srcs])
+            for r, srcs in zip(ref_ids, src_ids, strict=True)
+        ]).to(self.device)  # (B, N, 4, 4)
+        wta = self._wta()
+        kwargs = {} if sections is None else {"sections": sections}
+        with torch.inference_mode(), autocast(self.device, self.precision):
+            ref_feat = torch.cat([self.features(r) for r in ref_ids])
+            src_feat = torch.stack([torch.cat([self.features(s) for s in srcs]) for srcs in src_ids])
+            for _, logit in self._fast.sweep(ref_feat, src_feat, transforms, depths, **kwargs):
+                wta.update(logit)
+            depth, conf = self._finish(wta, depths)
+        seconds = (time.perf_counter() - start) / len(ref_ids)
+        depth = depth.cpu().numpy().astype(np.float32)
+        conf = conf.float().cpu().numpy().astype(np.float32)
+        return [DepthResult(depth=depth[b], confidence=conf[b], seconds=seconds) for b in range(len(ref_ids))]
 
 
 def select_sources(sources: Sequence[tuple[int, float]], available: Mapping[int, object], num_src: int) -> list[int]:
