@@ -17,6 +17,7 @@ from mvs.errors import ConfigError, MVSError
 from mvs.io.cams import Camera
 from mvs.io.pair import PairList
 from mvs.synth.layouts import LAYOUTS
+from mvs.synth.photo_textures import PhotoBank, apply_photo_textures
 from mvs.synth.render import Light, LightRig, Renderer
 from mvs.synth.sensor import auto_exposure, expose, random_sensors
 from mvs.synth.shapes import rotation
@@ -33,6 +34,7 @@ PAIR_POINTS = 4000  # surface points sampled for view selection
 PAIR_DEPTH_TOLERANCE = 0.02  # relative depth agreement that counts a point as visible in a view
 NUM_SRC = 10
 DEPTH_MARGIN = 0.05
+PHOTO_STREAM = 7  # extra SeedSequence entry of the photo-texture draws
 
 
 @dataclass(frozen=True)
@@ -178,7 +180,8 @@ def _gt_pairs(cameras: list[Camera], depths: np.ndarray, rng: np.random.Generato
 
 
 def generate_sample(seed: int, kind: str = "object", views: int | None = None,
-                    size: tuple[int, int] = DEFAULT_SIZE) -> SynthSample:
+                    size: tuple[int, int] = DEFAULT_SIZE, photos: PhotoBank | None = None,
+                    photo_share: float = 0.0) -> SynthSample:
     """Generate one synthetic scene in memory (nothing is written, nothing printed).
 
     Args:
@@ -186,6 +189,10 @@ def generate_sample(seed: int, kind: str = "object", views: int | None = None,
         kind: "object", "indoor" or "outdoor".
         views: number of views (default: :data:`DEFAULT_VIEWS` of the kind).
         size: (W, H) of every image.
+        photos: crops of real photographs; with ``photo_share`` > 0 that share of the materials (drawn
+            per material by a stream of its own, so geometry, poses and lights stay those of the seed)
+            becomes real photographic texture (:mod:`mvs.synth.photo_textures`, training time only).
+        photo_share: probability that a material is replaced by a photo crop.
 
     Raises:
         ConfigError: a bad argument.
@@ -196,7 +203,11 @@ def generate_sample(seed: int, kind: str = "object", views: int | None = None,
     streams = np.random.SeedSequence([int(seed), KINDS.index(kind)]).spawn(5)
     layout_rng, pose_rng, light_rng, sensor_rng, pair_rng = (np.random.default_rng(s) for s in streams)
     layout = LAYOUTS[kind](layout_rng)
-    renderer = Renderer(layout.world)
+    world = layout.world
+    if photos is not None and photo_share > 0:
+        photo_rng = np.random.default_rng(np.random.SeedSequence([int(seed), KINDS.index(kind), PHOTO_STREAM]))
+        world = apply_photo_textures(world, photos, photo_rng, photo_share)
+    renderer = Renderer(world)
     for _ in range(MAX_POSE_TRIES):
         K, cam_T_world = layout.sample_poses(pose_rng, views, size)
         primary = renderer.primary(K, cam_T_world, size)

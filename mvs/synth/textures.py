@@ -13,6 +13,7 @@ the world size of a pixel on the surface at that point.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -21,7 +22,12 @@ from mvs.errors import ConfigError
 from mvs.synth.noise import fbm, octave_weight, value_noise
 from mvs.synth.shapes import random_rotation
 
-PATTERNS = ("uniform", "fbm", "stripes", "checker", "marble", "spots", "tiles", "bricks", "windows")
+if TYPE_CHECKING:
+    from mvs.synth.photo_textures import PhotoTexture
+
+PATTERNS = ("uniform", "fbm", "stripes", "checker", "marble", "spots", "tiles", "bricks", "windows", "photo")
+"""Pattern names; "photo" (a crop of a real photograph, :mod:`mvs.synth.photo_textures`) is never drawn
+by :func:`random_material`: it replaces materials only when a training run supplies photographs."""
 FBM_STD = 0.17  # spread of mvs.synth.noise.fbm around 0.5
 
 
@@ -47,6 +53,7 @@ class Material:
         specular: Blinn-Phong weight (0 = Lambertian).
         shininess: Blinn-Phong exponent.
         seed: noise seed of this material.
+        photo: the crop of a "photo" material (None for the procedural patterns).
     """
 
     pattern: str
@@ -66,9 +73,12 @@ class Material:
     specular: float = 0.0
     shininess: float = 32.0
     seed: int = 0
+    photo: PhotoTexture | None = None
 
     def __post_init__(self) -> None:
         require(self.pattern in PATTERNS, ConfigError, f"Material.pattern {self.pattern!r} not in {PATTERNS}")
+        require((self.pattern == "photo") == (self.photo is not None), ConfigError,
+                "Material.photo is required by the 'photo' pattern and only by it")
         require(self.scale > 0, ConfigError, f"Material.scale must be > 0, got {self.scale}")
 
 
@@ -211,6 +221,10 @@ def albedo(mat: Material, points: np.ndarray, normals: np.ndarray, footprint: np
         color = _mix(c[0], c[1], t)
     elif p in ("tiles", "bricks"):
         color = _tiles(mat, x, fp, normals, brick=p == "bricks")
+    elif p == "photo":
+        from mvs.synth.photo_textures import photo_albedo  # that module builds on this one
+
+        color = photo_albedo(mat, x, normals, fp)
     else:
         color = _windows(mat, x, fp, normals)
     if mat.dirt > 0:

@@ -39,6 +39,16 @@ class TrainConfig:
         threads: torch CPU threads (0 = leave torch's default).
         random_sweep: pick the sweep direction at random per sample (paper), else always forward.
         seed: seed of the sampling and initialisation RNGs.
+        photo_dirs: directories of real photographs whose crops texture the generated scenes (read at
+            training time from outside the repository, never copied into it); empty = procedural only.
+        photo_exclude: file-name glob patterns under ``photo_dirs`` to leave out (frames kept for evaluation).
+        photo_share: probability that a material of a training scene becomes a photo crop.
+        photometric: probability that a sample gets per-view exposure, gamma, white-balance and
+            vignetting changes (:mod:`mvs.training.photometric`).
+        dark_background: probability that a sample's pixels without ground truth are darkened to near
+            black (objects on a black background, as in Middlebury's temple).
+        init_from: a ``state.pt`` of an earlier run whose weights and Adam moments start this run when
+            its folder has no state yet (resolution, views and planes may differ; the layout may not).
     """
 
     model: NR2Config = field(default_factory=NR2Config)
@@ -64,6 +74,12 @@ class TrainConfig:
     threads: int = 0
     random_sweep: bool = True
     seed: int = 0
+    photo_dirs: tuple[str, ...] = ()
+    photo_exclude: tuple[str, ...] = ()
+    photo_share: float = 0.0
+    photometric: float = 0.0
+    dark_background: float = 0.0
+    init_from: str = ""
 
     def __post_init__(self) -> None:
         w, h = self.size
@@ -81,6 +97,11 @@ class TrainConfig:
         for name in ("steps", "batch_size", "num_depth", "pool_size", "val_every", "checkpoint_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("photo_share", "photometric", "dark_background"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ConfigError(f"{name} must be a probability in [0, 1], got {getattr(self, name)}")
+        if self.photo_share > 0 and not self.photo_dirs:
+            raise ConfigError("photo_share > 0 needs photo_dirs (directories of real photographs)")
         if not self.lr > 0:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
 
@@ -89,6 +110,8 @@ class TrainConfig:
         d["model"] = self.model.to_dict()
         d["size"] = list(self.size)
         d["kinds"] = list(self.kinds)
+        d["photo_dirs"] = list(self.photo_dirs)
+        d["photo_exclude"] = list(self.photo_exclude)
         return d
 
     @classmethod
@@ -102,8 +125,9 @@ class TrainConfig:
             data["model"] = NR2Config.from_dict(data["model"])
         if "size" in data:
             data["size"] = tuple(int(v) for v in data["size"])
-        if "kinds" in data:
-            data["kinds"] = tuple(data["kinds"])
+        for name in ("kinds", "photo_dirs", "photo_exclude"):
+            if name in data:
+                data[name] = tuple(data[name])
         return cls(**data)
 
     @classmethod

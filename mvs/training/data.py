@@ -12,7 +12,9 @@ import torch
 from mvs.geometry import relative_projection
 from mvs.io.cams import Camera
 from mvs.synth import generate_sample
+from mvs.synth.photo_textures import PhotoBank
 from mvs.training.config import TrainConfig
+from mvs.training.photometric import photometric_jitter
 
 
 @dataclass
@@ -41,9 +43,10 @@ def kind_of(cfg: TrainConfig, seed: int) -> str:
     return cfg.kinds[seed % len(cfg.kinds)]
 
 
-def make_scene(cfg: TrainConfig, seed: int) -> CachedScene:
-    """Generate one scene in memory at the training resolution."""
-    sample = generate_sample(seed, kind=kind_of(cfg, seed), views=cfg.scene_views, size=cfg.size)
+def make_scene(cfg: TrainConfig, seed: int, photos: PhotoBank | None = None) -> CachedScene:
+    """Generate one scene in memory at the training resolution (with ``photos``: real photo textures)."""
+    sample = generate_sample(seed, kind=kind_of(cfg, seed), views=cfg.scene_views, size=cfg.size,
+                             photos=photos, photo_share=cfg.photo_share if photos is not None else 0.0)
     cams = list(sample.cameras)
     ids = list(range(len(cams)))
     width = max(len(sample.pairs.get(v, [])) for v in ids)
@@ -62,10 +65,15 @@ def make_scene(cfg: TrainConfig, seed: int) -> CachedScene:
 
 
 class SceneCache:
-    """Generated scenes by seed, kept as ``.npz`` files so every later epoch costs no rendering."""
+    """Generated scenes by seed, kept as ``.npz`` files so every later epoch costs no rendering.
 
-    def __init__(self, cfg: TrainConfig, root: str | os.PathLike | None) -> None:
+    With ``photos`` (training scenes of a config with ``photo_share`` > 0) the scenes carry real
+    photo textures and are cached under their own names.
+    """
+
+    def __init__(self, cfg: TrainConfig, root: str | os.PathLike | None, photos: PhotoBank | None = None) -> None:
         self.cfg = cfg
+        self.photos = photos
         self.root = Path(root) if root is not None else None
         if self.root is not None:
             self.root.mkdir(parents=True, exist_ok=True)
@@ -74,7 +82,8 @@ class SceneCache:
         if self.root is None:
             return None
         w, h = self.cfg.size
-        return self.root / f"{kind_of(self.cfg, seed)}_{w}x{h}_v{self.cfg.scene_views}_{seed}.npz"
+        tag = f"_photo{self.cfg.photo_share:g}" if self.photos is not None else ""
+        return self.root / f"{kind_of(self.cfg, seed)}_{w}x{h}_v{self.cfg.scene_views}{tag}_{seed}.npz"
 
     def get(self, seed: int) -> CachedScene:
         path = self._path(seed)
@@ -84,7 +93,7 @@ class SceneCache:
                     return CachedScene(**{k: z[k] for k in z.files})
             except (OSError, ValueError, KeyError, TypeError):
                 path.unlink(missing_ok=True)  # a torn file from an interrupted run: regenerate it
-        scene = make_scene(self.cfg, seed)
+        scene = make_scene(self.cfg, seed, self.photos)
         if path is not None:
             tmp = path.with_name(path.name + ".tmp.npz")
             np.savez(tmp, **scene.__dict__)
@@ -122,13 +131,17 @@ def draw_sample(scene: CachedScene, num_views: int, rng: np.random.Generator, to
     return ref, others
 
 
-def make_batch(scenes: list[CachedScene], cfg: TrainConfig, rng: np.random.Generator) -> Batch:
-    """Stack one sample of each scene into a batch."""
+def make_batch(scenes: list[CachedScene], cfg: TrainConfig, rng: np.random.Generator, augment: bool = True) -> Batch:
+    """Stack one sample of each scene into a batch (``augment``: the config's photometric changes)."""
     images, transforms, ranges, gts, backward = [], [], [], [], []
     for scene in scenes:
         ref, srcs = draw_sample(scene, cfg.num_views, rng)
         views = [ref, *srcs]
-        images.append(torch.from_numpy(scene.images[views].copy()).permute(0, 3, 1, 2))
+        pixels = scene.images[views].copy()
+        if augment and cfg.photometric > 0 and rng.random() < cfg.photometric:
+            dark = bool(rng.random() < cfg.dark_background)
+            pixels = photometric_jitter(pixels, scene.gt_depths[views], rng, dark_background=dark)
+        images.append(torch.from_numpy(pixels).permute(0, 3, 1, 2))
         ref_cam = scene.camera(ref)
         transforms.append(torch.stack([
             torch.from_numpy(relative_projection(scene.camera(s), ref_cam)).float() for s in srcs

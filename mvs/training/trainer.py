@@ -28,11 +28,13 @@ from mvs.model.checkpoint import save_checkpoint
 from mvs.model.features import standardize_images
 from mvs.model.loss import depth_cross_entropy, depth_to_bin
 from mvs.model.nr2net import NR2Net, build_model
+from mvs.synth.photo_textures import PhotoBank
 from mvs.training.config import TrainConfig
 from mvs.training.data import Batch, SceneCache, make_batch
 
 STATE_VERSION = 1
-RESUMABLE_CHANGES = ("steps", "val_every", "checkpoint_every", "log_every", "threads", "device", "val_scenes")
+RESUMABLE_CHANGES = ("steps", "val_every", "checkpoint_every", "log_every", "threads", "device", "val_scenes",
+                     "init_from", "photo_dirs")
 """Fields that may differ between the stored config and the one a run is resumed with."""
 
 
@@ -76,8 +78,12 @@ class Trainer:
         self.wall_seconds = 0.0
         self.recent: list[StepStats] = []  # the steps since the last log line
         self.stop_requested = False  # set (e.g. by a signal handler) to stop after the current step
-        self.cache = SceneCache(cfg, cache_dir)
-        self.val_cache = SceneCache(cfg, cache_dir)
+        photos = None
+        if cfg.photo_share > 0:
+            photos = PhotoBank.from_dirs(cfg.photo_dirs, exclude=cfg.photo_exclude, seed=cfg.seed)
+            self.log(f"photo textures: {len(photos)} crops from {list(cfg.photo_dirs)}")
+        self.cache = SceneCache(cfg, cache_dir, photos)
+        self.val_cache = SceneCache(cfg, cache_dir)  # validation: the plain generator, like the evaluation set
 
     # -- state -------------------------------------------------------------------------------------
     @property
@@ -132,6 +138,30 @@ class Trainer:
         self.wall_seconds = float(payload["wall_seconds"])
         return True
 
+    def init_from(self, path: str | os.PathLike) -> int:
+        """Start from another run's ``state.pt``: its weights and Adam moments, this config's schedule.
+
+        The network's layout must match (same parameter names and shapes); resolution, views and planes
+        may differ, since the network is fully convolutional and recurrent over planes. Returns the
+        parent's step count (logged as ``init_from`` in ``log.jsonl``).
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"init_from: {path} is not a file")
+        payload = torch.load(path, map_location=self.device, weights_only=True)
+        parent = TrainConfig.from_dict(payload["config"])
+        if parent.model != self.cfg.model:
+            raise ConfigError(f"init_from: {path} has a different network config ({parent.model} vs {self.cfg.model})")
+        self.model.load_state_dict(payload["model"], strict=True)
+        self.optimizer.load_state_dict(payload["optimizer"])
+        for group in self.optimizer.param_groups:  # this run's learning rate, not the parent's decayed one
+            group["lr"] = self.cfg.lr
+            group["initial_lr"] = self.cfg.lr
+        parent_step = int(payload["step"])
+        self._append_log({"step": 0, "init_from": str(path), "parent_step": parent_step,
+                          "parent_wall_seconds": float(payload["wall_seconds"])})
+        return parent_step
+
     def _append_log(self, record: dict[str, Any]) -> None:
         with open(self.run_dir / "log.jsonl", "a") as f:
             f.write(json.dumps(record) + "\n")
@@ -174,7 +204,8 @@ class Trainer:
         for i in range(cfg.val_scenes):
             seed = cfg.val_seed + i
             scene = self.val_cache.get(seed)
-            batch = make_batch([scene], cfg.with_overrides(random_sweep=False), np.random.default_rng(seed))
+            batch = make_batch([scene], cfg.with_overrides(random_sweep=False), np.random.default_rng(seed),
+                               augment=False)
             depths = batch_depths(batch, cfg.num_depth, self.device)
             with autocast(self.device, self.precision):
                 logits = self.model(standardize_images(batch.images.to(self.device)),
@@ -189,6 +220,14 @@ class Trainer:
             out = self.run_dir / "val" / f"step_{self.step:06d}.png"
             validation_figure(rows[:4], out)
         return figures
+
+    def log_validation(self) -> dict[str, float]:
+        """Validate at the current step and append the figures to ``log.jsonl``."""
+        val = self.validate()
+        rec = {"step": self.step, "validation": val}
+        self._append_log(rec)
+        self.log(json.dumps(rec))
+        return val
 
     def run(self, max_steps: int | None = None, on_step: Callable[[StepStats], None] | None = None) -> list[StepStats]:
         """Train up to ``cfg.steps`` (or ``max_steps`` more steps), checkpointing and validating as configured.
@@ -218,10 +257,7 @@ class Trainer:
                 self._append_log(rec)
                 self.log(json.dumps(rec))
             if s.step % cfg.val_every == 0 or s.step == cfg.steps:
-                val = self.validate()
-                rec = {"step": s.step, "validation": val}
-                self._append_log(rec)
-                self.log(json.dumps(rec))
+                self.log_validation()
             if s.step % cfg.checkpoint_every == 0 or s.step == end or self.stop_requested:
                 self.save_state()
         return stats

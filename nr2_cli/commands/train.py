@@ -22,6 +22,11 @@ def train_cmd(
     threads: int | None = typer.Option(None, help="Torch CPU threads."),
     device: str | None = typer.Option(None, help="auto, cpu, cuda."),
     fresh: bool = typer.Option(False, "--fresh", help="Ignore an existing state in the run folder."),
+    init_from: Path | None = typer.Option(None, "--init-from",
+                                          help="Start a new run from another run's state.pt (weights, Adam moments)."),
+    photo_dir: list[Path] | None = typer.Option(None, "--photo-dir",
+                                                help="Directory of real photographs for photo textures "
+                                                     "(replaces the config's photo_dirs; repeatable)."),
 ) -> None:
     """Train (or resume training) NR2-Net with cross-entropy over inverse-depth bins."""
     cfg = TrainConfig.from_file(config) if config is not None else TrainConfig()
@@ -34,8 +39,12 @@ def train_cmd(
         overrides["device"] = device
     if non_local is not None:
         overrides["model_non_local"] = non_local
+    if init_from is not None:
+        overrides["init_from"] = str(init_from)
+    if photo_dir:
+        overrides["photo_dirs"] = tuple(str(p) for p in photo_dir)
     cfg = cfg.with_overrides(**overrides)
-    trainer = Trainer(cfg, run_dir, cache_dir if cache_dir is not None else run_dir / "cache")
+    trainer = Trainer(cfg, run_dir, cache_dir if cache_dir is not None else run_dir / "cache", log=info)
 
     def request_stop(signum: int, _frame: object) -> None:
         info(f"signal {signum}: saving the state after this step")
@@ -45,6 +54,10 @@ def train_cmd(
     signal.signal(signal.SIGINT, request_stop)
     if not fresh and trainer.resume():
         info(f"resumed {run_dir} at step {trainer.step}")
+    elif cfg.init_from:
+        parent = trainer.init_from(cfg.init_from)
+        info(f"started {run_dir} from {cfg.init_from} (its step {parent})")
+        trainer.log_validation()  # the parent's figures at this run's resolution: the mark to beat
     with Progress(
         TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[status]}"),
         TimeRemainingColumn(), console=stderr,
