@@ -93,8 +93,9 @@ def test_a_run_starts_from_another_runs_state_at_a_new_resolution(tmp_path) -> N
     parent = Trainer(TINY, tmp_path / "parent", tmp_path / "cache")
     parent.run()
     _photos(tmp_path / "p")
-    child_cfg = TINY.with_overrides(size=(48, 32), num_views=3, num_depth=12, lr=3e-4, photo_dirs=(str(tmp_path / "p"),),
-                                    photo_share=0.5, photometric=1.0, dark_background=0.5)
+    child_cfg = TINY.with_overrides(size=(48, 32), num_views=3, num_depth=12, lr=3e-4,
+                                    photo_dirs=(str(tmp_path / "p"),), photo_share=0.5, photometric=1.0,
+                                    dark_background=0.5)
     child = Trainer(child_cfg, tmp_path / "child", tmp_path / "cache")
     assert child.init_from(tmp_path / "parent" / "state.pt") == 2
     for (name, a), b in zip(parent.model.state_dict().items(), child.model.state_dict().values(), strict=True):
