@@ -3,7 +3,10 @@
 Figures (over the pixels whose ground truth is valid, i.e. finite and > 0):
 
 - ``abs_rel``: mean of ``|d - gt| / gt``;
-- ``within_1``, ``within_2``, ``within_5``: shares of pixels with a relative error below 1 %, 2 %, 5 %;
+- ``within_1``, ``within_2``, ``within_5``, ``within_10``: shares of pixels with a relative error below
+  1 %, 2 %, 5 %, 10 % (10 %: the robust figure on sensor ground truth such as 7-Scenes');
+- ``abs_rel_capped``: mean of ``min(|d - gt| / gt, 1)`` (the per-pixel cap of PatchmatchNet-style tables,
+  so that a few wild pixels do not dominate);
 - ``coverage``: share of pixels with a prediction.
 
 A missing prediction (depth <= 0 or not finite, e.g. a plane-sweep pixel that no source view sees) counts as
@@ -41,7 +44,7 @@ from mvs.io.pfm import read_pfm
 from mvs.model.checkpoint import load_model
 from mvs.scene import CAM_DIR, GT_DEPTH_DIR, IMAGE_DIR, PAIR_FILE, Scene, load_scene, prepare_view
 
-THRESHOLDS = (0.01, 0.02, 0.05)
+THRESHOLDS = (0.01, 0.02, 0.05, 0.10)
 """Relative error thresholds of the ``within_*`` figures."""
 
 NCC_LABEL = "ncc"
@@ -56,12 +59,14 @@ class DepthScores:
         covered: of those, pixels with a prediction.
         rel_sum: sum of the relative errors (1 for a missing prediction).
         below: numbers of pixels with a relative error below each of :data:`THRESHOLDS`.
+        rel_capped_sum: sum of the relative errors capped at 1 per pixel.
     """
 
     pixels: int = 0
     covered: int = 0
     rel_sum: float = 0.0
     below: tuple[int, ...] = (0,) * len(THRESHOLDS)
+    rel_capped_sum: float = 0.0
 
     def __add__(self, other: DepthScores) -> DepthScores:
         return DepthScores(
@@ -69,12 +74,18 @@ class DepthScores:
             self.covered + other.covered,
             self.rel_sum + other.rel_sum,
             tuple(a + b for a, b in zip(self.below, other.below, strict=True)),
+            self.rel_capped_sum + other.rel_capped_sum,
         )
 
     @property
     def abs_rel(self) -> float:
         """Mean relative error; NaN without pixels."""
         return self.rel_sum / self.pixels if self.pixels else math.nan
+
+    @property
+    def abs_rel_capped(self) -> float:
+        """Mean relative error with each pixel's error capped at 1; NaN without pixels."""
+        return self.rel_capped_sum / self.pixels if self.pixels else math.nan
 
     @property
     def coverage(self) -> float:
@@ -87,9 +98,10 @@ class DepthScores:
         return self.below[THRESHOLDS.index(threshold)] / self.pixels if self.pixels else math.nan
 
     def figures(self) -> dict[str, float]:
-        """``abs_rel``, ``within_1``, ``within_2``, ``within_5`` and ``coverage`` (NaN without pixels)."""
+        """``abs_rel``, ``within_1``, ``within_2``, ``within_5``, ``within_10`` and ``coverage`` (NaN without pixels)."""
         out = {"abs_rel": self.abs_rel}
         out.update({_within_key(t): self.within(t) for t in THRESHOLDS})
+        out["abs_rel_capped"] = self.abs_rel_capped
         out["coverage"] = self.coverage
         return out
 
@@ -98,7 +110,7 @@ def _within_key(threshold: float) -> str:
     return f"within_{round(threshold * 100):d}"
 
 
-FIGURES = ("abs_rel", *(_within_key(t) for t in THRESHOLDS), "coverage")
+FIGURES = ("abs_rel", *(_within_key(t) for t in THRESHOLDS), "abs_rel_capped", "coverage")
 """The names of the figures, in table order."""
 
 
@@ -125,6 +137,7 @@ def depth_scores(depth: np.ndarray, gt: np.ndarray) -> DepthScores:
         covered=int(predicted.sum()),
         rel_sum=float(rel.sum()),
         below=tuple(int((rel < t).sum()) for t in THRESHOLDS),
+        rel_capped_sum=float(np.minimum(rel, 1.0).sum()),
     )
 
 

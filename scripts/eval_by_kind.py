@@ -9,7 +9,8 @@ import json
 import sys
 from collections import defaultdict
 
-FIGURES = ("abs_rel", "within_1", "within_2", "within_5")
+FIGURES = ("abs_rel", "abs_rel_capped", "within_1", "within_2", "within_5", "within_10")
+HEADERS = ("abs rel %", "abs rel capped %", "< 1 %", "< 2 %", "< 5 %", "< 10 %")
 
 
 def main() -> None:
@@ -20,10 +21,13 @@ def main() -> None:
         for method, figures in scene["methods"].items():
             groups[kind][method].append(figures)
             groups["all"][method].append(figures)
-    lines = ["| kind | method | scenes | abs rel % | < 1 % | < 2 % | < 5 % |", "|---|---|---|---|---|---|---|"]
+    present = [(f, h) for f, h in zip(FIGURES, HEADERS, strict=True)
+               if all(f in m for s in data["scenes"] for m in s["methods"].values())]  # older files lack some
+    lines = ["| kind | method | scenes | " + " | ".join(h for _, h in present) + " |",
+             "|---|---|---|" + "---|" * len(present)]
     for kind in sorted(groups, key=lambda k: (k == "all", k)):
         for method, rows in groups[kind].items():
-            means = [100 * sum(r[f] for r in rows) / len(rows) for f in FIGURES]
+            means = [100 * sum(r[f] for r in rows) / len(rows) for f, _ in present]
             lines.append(f"| {kind} | {method} | {len(rows)} | " + " | ".join(f"{m:.2f}" for m in means) + " |")
     sys.stdout.write("\n".join(lines) + "\n")
 

@@ -6,6 +6,7 @@ values and whatever geometry it knows (sparse points, a bounding box):
 - :mod:`mvs.importers.colmap`: COLMAP sparse models, text and binary (undistorted images).
 - :mod:`mvs.importers.projection_sets`: one projection matrix per image, e.g. Middlebury ``*_par.txt``.
 - :mod:`mvs.importers.strecha`: Strecha-style ``*.camera`` files.
+- :mod:`mvs.importers.sevenscenes`: Microsoft 7-Scenes RGB-D frames, with their sensor depth as ground truth.
 
 Then :mod:`mvs.importers.scene_writer` derives depth ranges (:mod:`mvs.importers.depth_range`) and the
 pair list (:func:`mvs.view_selection.pair_scores`, on stand-in points from

@@ -19,6 +19,8 @@ _COLUMNS = (
     ("within_1", "<1%"),
     ("within_2", "<2%"),
     ("within_5", "<5%"),
+    ("within_10", "<10%"),
+    ("abs_rel_capped", "rel cap"),
     ("coverage", "cover"),
 )
 
@@ -103,7 +105,7 @@ def evaluate_cmd(
     no_ncc: bool = typer.Option(False, "--no-ncc", help="Leave out the plane-sweep NCC baseline."),
     max_refs: int | None = typer.Option(None, "--max-refs", help="Reference views evaluated per scene (default: all)."),
 ) -> None:
-    """Relative depth error and shares within 1/2/5 % per scene and overall, for each method."""
+    """Relative depth error and shares within 1/2/5/10 % per scene and overall, for each method."""
     folders = find_scenes([*scenes, *(scene_dirs or [])]) if (scenes or scene_dirs) else []
     if not folders:
         raise ConfigError("no scene given: pass --scenes DIR (a scene or a folder of scenes)")

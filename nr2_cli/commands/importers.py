@@ -1,4 +1,4 @@
-"""``nr2 import colmap|middlebury|strecha SRC --out DIR``: convert calibrated photo sets to MVSNet scenes."""
+"""``nr2 import colmap|middlebury|strecha|7scenes SRC --out DIR``: convert calibrated photo sets to MVSNet scenes."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ from mvs.importers.colmap import import_colmap
 from mvs.importers.montage import write_montage
 from mvs.importers.projection_sets import import_projection_set
 from mvs.importers.scene_writer import ImportOptions, ImportResult
+from mvs.importers.sevenscenes import import_7scenes
 from mvs.importers.strecha import import_strecha
 from mvs.io.cams import DEFAULT_NUM_DEPTH
 from nr2_cli.output import emit_json, info, result
@@ -171,6 +172,31 @@ def strecha_cmd(
         box=_box(bbox),
         depth_range=depth_range,
     )
+    _report(summary, as_json, montage)
+
+
+@import_app.command("7scenes")
+def sevenscenes_cmd(
+    src: Path = typer.Argument(..., help="Folder of 7-Scenes frames (frame-NNNNNN.color/depth/pose, intrinsics)."),
+    out: Path = OUT,
+    max_dim: int | None = MAX_DIM,
+    num_src: int = NUM_SRC,
+    margin: float | None = typer.Option(None, "--margin", help="Relative depth-range margin (default 0.25)."),
+    start: int = typer.Option(0, "--start", help="First frame number."),
+    stop: int | None = typer.Option(None, "--stop", help="Frame numbers below this (default: all)."),
+    every: int = typer.Option(1, "--every", help="Every how many frame numbers a frame is imported."),
+    gt_every: int = typer.Option(1, "--gt-every", help="Ground truth for every N-th imported view (the references)."),
+    num_depth: int = NUM_DEPTH,
+    force: bool = FORCE,
+    montage: Path | None = MONTAGE,
+    as_json: bool = JSON,
+) -> None:
+    """Import 7-Scenes RGB-D frames as a scene with gt_depths/ (sensor depth) for `nr2 evaluate`.
+
+    Depth ranges: 1st/99th percentiles of the measured depth each frame sees, widened by --margin.
+    """
+    summary = import_7scenes(src, out, _options(max_dim, num_src, margin, num_depth, force),
+                             start=start, stop=stop, every=every, gt_every=gt_every)
     _report(summary, as_json, montage)
 
 
