@@ -25,6 +25,7 @@ from mvs.model.features import standardize_images
 from mvs.model.nr2net import NR2Net
 
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+CONFIDENCES = ("max", "mass")
 
 
 class OnlineWTA:
@@ -33,25 +34,31 @@ class OnlineWTA:
     Feed planes in order with :meth:`update`; :meth:`result` gives the winning plane, the max
     probability ``exp(max - logsumexp)``, the log-sum-exp and a refined fractional plane index: the
     probability-weighted mean index over the winner and its ``radius`` neighbours on each side.
+    With ``mass_radius`` set, :meth:`mass` gives the probability mass of the winner and its
+    ``mass_radius`` neighbours on each side (MVSNet's confidence), from the same single pass.
     """
 
-    def __init__(self, radius: int = 1) -> None:
+    def __init__(self, radius: int = 1, mass_radius: int | None = None) -> None:
         if radius < 0:
             raise ConfigError(f"refinement radius must be >= 0, got {radius}")
+        if mass_radius is not None and mass_radius < 0:
+            raise ConfigError(f"confidence mass radius must be >= 0, got {mass_radius}")
         self.radius = radius
+        self.mass_radius = mass_radius
+        self._r = max(radius, mass_radius or 0)  # radius of the kept window of logits
         self.count = 0
         self.max: torch.Tensor | None = None
         self.index: torch.Tensor | None = None
         self.lse: torch.Tensor | None = None
-        self.window: torch.Tensor | None = None  # (B, 2r+1, H, W) logits around the winner
-        self.history: list[torch.Tensor] = []  # the last r logits
+        self.window: torch.Tensor | None = None  # (B, 2R+1, H, W) logits around the winner
+        self.history: list[torch.Tensor] = []  # the last R logits
 
     def update(self, logit: torch.Tensor) -> None:
         """Consume the next plane's logits, (B, H, W)."""
         check_shape(logit, "B H W", "logit")
         logit = logit.float()
         k = self.count
-        r = self.radius
+        r = self._r
         if self.max is None:
             self.max = logit.clone()
             self.index = torch.zeros_like(logit, dtype=torch.long)
@@ -81,6 +88,11 @@ class OnlineWTA:
                 self.history.pop(0)
         self.count += 1
 
+    def _window_prob(self, radius: int) -> torch.Tensor:
+        """(B, 2 radius + 1, H, W) probabilities of the winner's neighbours (0 where absent)."""
+        R = self._r
+        return torch.exp(self.window[:, R - radius : R + radius + 1] - self.lse.unsqueeze(1))
+
     def result(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(index (B,H,W) long, max probability (B,H,W), log-sum-exp (B,H,W), refined index (B,H,W) float)."""
         if self.max is None:
@@ -89,10 +101,18 @@ class OnlineWTA:
         r = self.radius
         if r == 0:
             return self.index, conf, self.lse, self.index.float()
-        prob = torch.exp(self.window - self.lse.unsqueeze(1))  # exp(-inf) = 0 for absent neighbours
+        prob = self._window_prob(r)  # exp(-inf) = 0 for absent neighbours
         offsets = torch.arange(-r, r + 1, device=prob.device, dtype=prob.dtype).view(1, -1, 1, 1)
         frac = (prob * offsets).sum(1) / prob.sum(1).clamp(min=1e-12)
         return self.index, conf, self.lse, self.index.float() + frac
+
+    def mass(self) -> torch.Tensor:
+        """(B, H, W) probability mass of the winner and its ``mass_radius`` neighbours on each side."""
+        if self.mass_radius is None:
+            raise ValueError("OnlineWTA.mass() needs mass_radius set at construction")
+        if self.max is None:
+            raise ValueError("OnlineWTA.mass() before any update()")
+        return self._window_prob(self.mass_radius).sum(1).clamp(max=1.0)
 
 
 def sweep_hypotheses(depth_min: torch.Tensor, depth_max: torch.Tensor, num_depth: int, sweep: str) -> torch.Tensor:
@@ -181,6 +201,9 @@ class InferenceOptions:
         device: "auto", "cpu", "cuda", "cuda:1", ...
         sweep: "forward" (near to far; the paper at test time), "backward", or None for the model config's.
         refine_radius: neighbours on each side for the sub-plane refinement (0 disables it).
+        confidence: "max" (the paper's: probability of the winning plane) or "mass" (probability mass of
+            the winner and its ``confidence_radius`` neighbours on each side, as MVSNet).
+        confidence_radius: neighbours on each side counted by ``confidence="mass"``.
     """
 
     num_depth: int = 256
@@ -189,6 +212,8 @@ class InferenceOptions:
     device: str = "auto"
     sweep: str | None = None
     refine_radius: int = 1
+    confidence: str = "max"
+    confidence_radius: int = 2
 
     def __post_init__(self) -> None:
         if self.num_depth < 2:
@@ -199,6 +224,12 @@ class InferenceOptions:
             raise ConfigError(f"sweep must be one of {SWEEPS}, got {self.sweep!r}")
         if self.precision not in PRECISIONS:
             raise ConfigError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.confidence not in CONFIDENCES:
+            raise ConfigError(f"confidence must be one of {CONFIDENCES}, got {self.confidence!r}")
+        if self.confidence_radius < 0:
+            raise ConfigError(f"confidence_radius must be >= 0, got {self.confidence_radius}")
+        if self.refine_radius < 0:
+            raise ConfigError(f"refine_radius must be >= 0, got {self.refine_radius}")
 
 
 @dataclass
@@ -206,7 +237,8 @@ class DepthResult:
     """One view's output.
 
     Attributes:
-        depth: (H, W) float32 metric depth. confidence: (H, W) float32 max probability.
+        depth: (H, W) float32 metric depth. confidence: (H, W) float32 max probability, or the
+            probability mass around the winner with ``InferenceOptions.confidence="mass"``.
         seconds: wall time of the view (excluding the shared feature extraction of other views).
     """
 
@@ -283,10 +315,13 @@ class DepthEstimator:
             raise ConfigError(f"view {ref_id}: at least one source view is needed")
         start = time.perf_counter()
         src_ids = list(src_ids)[: self.options.num_src]
-        wta = OnlineWTA(self.options.refine_radius)
+        mass = self.options.confidence == "mass"
+        wta = OnlineWTA(self.options.refine_radius, self.options.confidence_radius if mass else None)
         for _, logit in self.stream(ref_id, src_ids):
             wta.update(logit)
         _, conf, _, refined = wta.result()
+        if mass:
+            conf = wta.mass()
         depth = index_to_depth(refined, self.hypotheses(ref_id))
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
