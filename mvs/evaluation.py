@@ -98,7 +98,7 @@ class DepthScores:
         return self.below[THRESHOLDS.index(threshold)] / self.pixels if self.pixels else math.nan
 
     def figures(self) -> dict[str, float]:
-        """``abs_rel``, ``within_1``, ``within_2``, ``within_5``, ``within_10`` and ``coverage`` (NaN without pixels)."""
+        """``abs_rel``, ``within_1`` .. ``within_10``, ``abs_rel_capped``, ``coverage`` (NaN without pixels)."""
         out = {"abs_rel": self.abs_rel}
         out.update({_within_key(t): self.within(t) for t in THRESHOLDS})
         out["abs_rel_capped"] = self.abs_rel_capped
