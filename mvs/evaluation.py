@@ -492,3 +492,47 @@ def evaluate(
             )
             table.results.append(SceneResult(scene.root, label, tuple(seen), scores, seconds))
     return table
+
+
+CONFIDENCE_BINS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0001)
+"""Edges of the confidence bins of :func:`reliability`."""
+
+
+@dataclass
+class ReliabilityTable:
+    """Per confidence bin: pixels and how many are within each of :data:`THRESHOLDS` (sums; they add up).
+
+    Attributes:
+        edges: (B + 1,) bin edges. pixels: (B,) pixels with ground truth per bin.
+        within: (B, T) pixels per bin with a relative error below each threshold.
+    """
+
+    edges: tuple[float, ...] = CONFIDENCE_BINS
+    pixels: np.ndarray = field(default_factory=lambda: np.zeros(len(CONFIDENCE_BINS) - 1, dtype=np.int64))
+    within: np.ndarray = field(default_factory=lambda: np.zeros((len(CONFIDENCE_BINS) - 1, len(THRESHOLDS)),
+                                                                dtype=np.int64))
+
+    def add(self, confidence: np.ndarray, depth: np.ndarray, gt: np.ndarray) -> None:
+        """Count one view: (H, W) confidence, predicted depth and ground truth (<= 0 = unknown)."""
+        check_shape(confidence, "H W", "confidence")
+        check_shape(depth, "H W", "depth", {"H": confidence.shape[0], "W": confidence.shape[1]})
+        check_shape(gt, "H W", "gt", {"H": confidence.shape[0], "W": confidence.shape[1]})
+        valid = np.isfinite(gt) & (gt > 0)
+        pred, ref = depth[valid].astype(np.float64), gt[valid].astype(np.float64)
+        rel = np.where(np.isfinite(pred) & (pred > 0), np.abs(pred - ref) / ref, 1.0)
+        b = np.clip(np.digitize(confidence[valid], self.edges) - 1, 0, len(self.edges) - 2)
+        self.pixels += np.bincount(b, minlength=len(self.pixels))
+        for t, threshold in enumerate(THRESHOLDS):
+            self.within[:, t] += np.bincount(b, weights=rel < threshold, minlength=len(self.pixels)).astype(np.int64)
+
+    def shares(self, threshold: float = 0.01) -> np.ndarray:
+        """(B,) share of each bin's pixels within ``threshold`` (NaN for an empty bin)."""
+        require(threshold in THRESHOLDS, ConfigError, f"threshold must be one of {THRESHOLDS}, got {threshold}")
+        t = THRESHOLDS.index(threshold)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(self.pixels > 0, self.within[:, t] / np.maximum(self.pixels, 1), np.nan)
+
+    def is_monotonic(self, threshold: float = 0.01, min_pixels: int = 100) -> bool:
+        """Whether the share within ``threshold`` rises with the confidence over bins of >= ``min_pixels``."""
+        shares = self.shares(threshold)[self.pixels >= min_pixels]
+        return bool(np.all(np.diff(shares) >= 0))

@@ -34,6 +34,9 @@ from mvs.previews import write_view_previews
 from mvs.scene import Scene, load_scene, prepare_view
 
 STAGES = ("loading", "depth", "fusion", "metrics", "done")
+DEFAULT_CONFIDENCE = "max"
+DEFAULT_CONFIDENCE_RADIUS = 2
+"""The confidence rule of jobs that name none (chosen from the measurements in docs/MODEL.md)."""
 
 
 class Canceled(MVSError):
@@ -53,6 +56,9 @@ class ReconstructParams:
         precision: "auto", "fp32", "bf16", "fp16".
         device: "auto", "cpu", "cuda", ...
         refine_radius: neighbours used by the sub-plane refinement (0 disables it).
+        confidence: "max" (the paper's max probability) or "mass" (probability mass of the winner and its
+            ``confidence_radius`` neighbours on each side, as MVSNet; see docs/MODEL.md for the choice).
+        confidence_radius: neighbours on each side counted by ``confidence="mass"``.
     """
 
     num_depth: int = 256
@@ -63,6 +69,8 @@ class ReconstructParams:
     precision: str = "auto"
     device: str = "auto"
     refine_radius: int = 1
+    confidence: str = DEFAULT_CONFIDENCE
+    confidence_radius: int = DEFAULT_CONFIDENCE_RADIUS
 
     def __post_init__(self) -> None:
         if self.fusion not in FUSION_MODES:
@@ -81,6 +89,8 @@ class ReconstructParams:
             "precision": self.precision,
             "device": self.device,
             "refine_radius": self.refine_radius,
+            "confidence": self.confidence,
+            "confidence_radius": self.confidence_radius,
         }
 
 

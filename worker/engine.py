@@ -34,6 +34,8 @@ def to_reconstruct_params(params: JobParams, device: str) -> ReconstructParams:
         fusion=params.fusion,
         precision=params.precision,
         device=device,
+        confidence=params.confidence,
+        confidence_radius=params.confidence_radius,
     )
 
 
