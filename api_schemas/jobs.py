@@ -92,7 +92,7 @@ class JobParams(BaseModel):
     fusion: FusionMode = Field("nr2", description="Fusion of the depth maps into one point cloud.")
     precision: Precision = Field("auto", description="Arithmetic of the network on the worker's device.")
     confidence: Literal["max", "mass"] = Field(
-        "max", description="Confidence rule: 'max' (the paper's max probability) or 'mass' (probability mass of "
+        "mass", description="Confidence rule: 'max' (the paper's max probability) or 'mass' (probability mass of "
         "the winner and its confidence_radius neighbours, as MVSNet); fusion thresholds apply to it.")
     confidence_radius: int = Field(2, ge=0, le=8, description="Neighbours on each side counted by 'mass'.")
 

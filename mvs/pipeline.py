@@ -34,7 +34,7 @@ from mvs.previews import write_view_previews
 from mvs.scene import Scene, load_scene, prepare_view
 
 STAGES = ("loading", "depth", "fusion", "metrics", "done")
-DEFAULT_CONFIDENCE = "max"
+DEFAULT_CONFIDENCE = "mass"
 DEFAULT_CONFIDENCE_RADIUS = 2
 """The confidence rule of jobs that name none (chosen from the measurements in docs/MODEL.md)."""
 

@@ -30,7 +30,7 @@ def reconstruct_cmd(
     fusion: str = typer.Option("nr2", help="Fusion mode: nr2, d2hc or fixed."),
     precision: str = typer.Option("auto", help="auto, fp32, bf16 (CPU/CUDA) or fp16 (CUDA)."),
     device: str = typer.Option("auto", help="auto, cpu, cuda, cuda:N."),
-    confidence: str = typer.Option("max", help="Confidence rule: max (the paper's) or mass (MVSNet's)."),
+    confidence: str = typer.Option("mass", help="Confidence rule: mass (MVSNet's, the default) or max (the paper's)."),
     confidence_radius: int = typer.Option(2, help="Neighbours on each side counted by --confidence mass."),
     no_skip: bool = typer.Option(False, "--no-skip", help="Recompute views whose outputs already exist."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
