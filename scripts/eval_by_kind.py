@@ -1,6 +1,7 @@
 """Per-kind summary of an ``nr2 evaluate --json`` file (mean over scenes, figures in %), as a Markdown table.
 
 Usage: python scripts/eval_by_kind.py docs/eval/heldout_synthetic.json
+       python scripts/eval_by_kind.py docs/eval/heldout_320x256/       (every *.json in it, one scene each)
 """
 
 from __future__ import annotations
@@ -8,13 +9,15 @@ from __future__ import annotations
 import json
 import sys
 from collections import defaultdict
+from pathlib import Path
 
 FIGURES = ("abs_rel", "abs_rel_capped", "within_1", "within_2", "within_5", "within_10")
 HEADERS = ("abs rel %", "abs rel capped %", "< 1 %", "< 2 %", "< 5 %", "< 10 %")
 
 
 def main() -> None:
-    data = json.load(open(sys.argv[1]))
+    files = [f for a in sys.argv[1:] for f in (sorted(Path(a).glob("*.json")) if Path(a).is_dir() else [Path(a)])]
+    data = {"scenes": [scene for f in files for scene in json.loads(f.read_text())["scenes"]]}
     groups: dict[str, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
     for scene in data["scenes"]:
         kind = scene["name"].split("_")[0]
