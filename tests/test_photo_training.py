@@ -117,3 +117,22 @@ def test_photo_options_are_checked() -> None:
         TrainConfig(photometric=1.5)
     cfg = TrainConfig(photo_dirs=("a",), photo_share=0.2, photo_exclude=("x*",))
     assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
+def test_a_photo_material_is_a_function_of_the_surface_point_and_averages_out_far_away() -> None:
+    import dataclasses
+
+    from mvs.synth.textures import albedo, random_material
+
+    rng = np.random.default_rng(4)
+    crop = rng.integers(0, 256, size=(64, 64, 3), dtype=np.uint8)
+    mat = dataclasses.replace(random_material(rng, 0.5, "fbm"), pattern="photo", photo=PhotoTexture.from_srgb(crop))
+    pts = rng.uniform(-2, 2, (4000, 3))
+    normals = np.tile([0.0, 0.0, 1.0], (4000, 1))
+    normals[::2] = [1.0, 0.0, 0.0]
+    a = albedo(mat, pts, normals, np.full(4000, 0.002))
+    np.testing.assert_array_equal(albedo(mat, pts[::-1], normals[::-1], np.full(4000, 0.002)), a[::-1])
+    assert a.std(axis=0).max() > 0.05
+    assert albedo(mat, pts, normals, np.full(4000, 50.0)).std(axis=0).max() < 0.01
+    with pytest.raises(ConfigError, match="photo"):
+        dataclasses.replace(mat, photo=None)

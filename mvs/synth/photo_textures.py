@@ -49,7 +49,7 @@ class PhotoTexture:
                 f"photo crop side must be a power of two >= 8, got {size}")
         level = np.clip(srgb_to_linear(crop.astype(np.float32) / 255.0), 0.0, 0.95).astype(np.float32)
         levels = [level]
-        while level.shape[0] > 4:
+        while level.shape[0] > 1:
             level = 0.25 * (level[0::2, 0::2] + level[1::2, 0::2] + level[0::2, 1::2] + level[1::2, 1::2])
             levels.append(level.astype(np.float32))
         return cls(levels=tuple(levels), source=source)

@@ -25,9 +25,11 @@ from mvs.synth.shapes import random_rotation
 if TYPE_CHECKING:
     from mvs.synth.photo_textures import PhotoTexture
 
-PATTERNS = ("uniform", "fbm", "stripes", "checker", "marble", "spots", "tiles", "bricks", "windows", "photo")
-"""Pattern names; "photo" (a crop of a real photograph, :mod:`mvs.synth.photo_textures`) is never drawn
-by :func:`random_material`: it replaces materials only when a training run supplies photographs."""
+PATTERNS = ("uniform", "fbm", "stripes", "checker", "marble", "spots", "tiles", "bricks", "windows")
+"""The procedural patterns."""
+MATERIAL_PATTERNS = (*PATTERNS, "photo")
+"""Every pattern a :class:`Material` may have: "photo" (a crop of a real photograph,
+:mod:`mvs.synth.photo_textures`) replaces materials only when a training run supplies photographs."""
 FBM_STD = 0.17  # spread of mvs.synth.noise.fbm around 0.5
 
 
@@ -76,7 +78,8 @@ class Material:
     photo: PhotoTexture | None = None
 
     def __post_init__(self) -> None:
-        require(self.pattern in PATTERNS, ConfigError, f"Material.pattern {self.pattern!r} not in {PATTERNS}")
+        require(self.pattern in MATERIAL_PATTERNS, ConfigError,
+                f"Material.pattern {self.pattern!r} not in {MATERIAL_PATTERNS}")
         require((self.pattern == "photo") == (self.photo is not None), ConfigError,
                 "Material.photo is required by the 'photo' pattern and only by it")
         require(self.scale > 0, ConfigError, f"Material.scale must be > 0, got {self.scale}")
