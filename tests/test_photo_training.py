@@ -136,3 +136,15 @@ def test_a_photo_material_is_a_function_of_the_surface_point_and_averages_out_fa
     assert albedo(mat, pts, normals, np.full(4000, 50.0)).std(axis=0).max() < 0.01
     with pytest.raises(ConfigError, match="photo"):
         dataclasses.replace(mat, photo=None)
+
+
+def test_a_time_budget_saves_the_state_between_step_checkpoints(tmp_path) -> None:
+    for seconds, saved_after_step_1 in ((1e-9, True), (0.0, False)):
+        cfg = TINY.with_overrides(steps=2, checkpoint_every=100, checkpoint_seconds=seconds)
+        trainer = Trainer(cfg, tmp_path / f"run{seconds}", tmp_path / "cache")
+        seen = []  # on_step runs before the loop's save of that step: at step 2 it sees step 1's save
+        trainer.run(on_step=lambda s, t=trainer, seen=seen: seen.append((s.step, t.state_path.is_file())))
+        assert seen == [(1, False), (2, saved_after_step_1)]
+        assert trainer.state_path.is_file()  # the end of the run always saves
+    with pytest.raises(ConfigError, match="checkpoint_seconds"):
+        TINY.with_overrides(checkpoint_seconds=-1.0)

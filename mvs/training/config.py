@@ -34,6 +34,8 @@ class TrainConfig:
         pool_size: distinct training scenes (cached on disk after first use).
         val_seed: first validation seed (>= EVAL_SEED_OFFSET). val_scenes: held-out scenes per validation.
         val_every / checkpoint_every / log_every: in steps.
+        checkpoint_seconds: also save the state when this much training wall time has passed since the last
+            save (0 = only by steps): on a shared machine a step may take minutes.
         precision: "auto", "fp32", "bf16", "fp16".
         device: "auto", "cpu", "cuda".
         threads: torch CPU threads (0 = leave torch's default).
@@ -69,6 +71,7 @@ class TrainConfig:
     val_every: int = 250
     checkpoint_every: int = 50
     log_every: int = 10
+    checkpoint_seconds: float = 0.0
     precision: str = "auto"
     device: str = "auto"
     threads: int = 0
@@ -102,6 +105,8 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be a probability in [0, 1], got {getattr(self, name)}")
         if self.photo_share > 0 and not self.photo_dirs:
             raise ConfigError("photo_share > 0 needs photo_dirs (directories of real photographs)")
+        if not self.checkpoint_seconds >= 0:
+            raise ConfigError(f"checkpoint_seconds must be >= 0, got {self.checkpoint_seconds}")
         if not self.lr > 0:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
 

@@ -34,7 +34,7 @@ from mvs.training.data import Batch, SceneCache, make_batch
 
 STATE_VERSION = 1
 RESUMABLE_CHANGES = ("steps", "val_every", "checkpoint_every", "log_every", "threads", "device", "val_scenes",
-                     "init_from", "photo_dirs")
+                     "init_from", "photo_dirs", "checkpoint_seconds")
 """Fields that may differ between the stored config and the one a run is resumed with."""
 
 
@@ -232,12 +232,14 @@ class Trainer:
     def run(self, max_steps: int | None = None, on_step: Callable[[StepStats], None] | None = None) -> list[StepStats]:
         """Train up to ``cfg.steps`` (or ``max_steps`` more steps), checkpointing and validating as configured.
 
-        The state is saved every ``checkpoint_every`` steps and when the run stops, so an interrupted run
-        loses at most ``checkpoint_every`` steps.
+        The state is saved every ``checkpoint_every`` steps, after ``checkpoint_seconds`` of wall time since
+        the last save (if set) and when the run stops, so an interrupted run loses at most
+        ``checkpoint_every`` steps.
         """
         cfg = self.cfg
         stats: list[StepStats] = []
         end = cfg.steps if max_steps is None else min(cfg.steps, self.step + max_steps)
+        last_save = time.monotonic()
         while self.step < end and not self.stop_requested:
             s = self.train_step()
             stats.append(s)
@@ -258,6 +260,8 @@ class Trainer:
                 self.log(json.dumps(rec))
             if s.step % cfg.val_every == 0 or s.step == cfg.steps:
                 self.log_validation()
-            if s.step % cfg.checkpoint_every == 0 or s.step == end or self.stop_requested:
+            overdue = cfg.checkpoint_seconds > 0 and time.monotonic() - last_save >= cfg.checkpoint_seconds
+            if s.step % cfg.checkpoint_every == 0 or s.step == end or self.stop_requested or overdue:
                 self.save_state()
+                last_save = time.monotonic()
         return stats
