@@ -148,3 +148,14 @@ def test_a_time_budget_saves_the_state_between_step_checkpoints(tmp_path) -> Non
         assert trainer.state_path.is_file()  # the end of the run always saves
     with pytest.raises(ConfigError, match="checkpoint_seconds"):
         TINY.with_overrides(checkpoint_seconds=-1.0)
+
+
+def test_the_continued_recipe_parses_and_starts_from_the_committed_state() -> None:
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    cfg = TrainConfig.from_file(root / "configs" / "train_full_160.toml")
+    parent = TrainConfig.from_file(root / "configs" / "train_full.toml")
+    assert cfg.size[0] >= 160 and cfg.size[1] >= 128 and cfg.num_views == 5 and cfg.num_depth > 48
+    assert cfg.model == parent.model  # the same network: the parent's state loads
+    assert (root / cfg.init_from).is_file()
