@@ -111,6 +111,10 @@ class JobParams(BaseModel):
     sfm_refine_principal_point: bool = Field(
         False, description="Photos without cameras: let bundle adjustment move the principal point off centre."
     )
+    confidence: Literal["max", "mass"] = Field(
+        "mass", description="Confidence rule: 'max' (the paper's max probability) or 'mass' (probability mass of "
+        "the winner and its confidence_radius neighbours, as MVSNet); fusion thresholds apply to it.")
+    confidence_radius: int = Field(2, ge=0, le=8, description="Neighbours on each side counted by 'mass'.")
 
     @field_validator("views")
     @classmethod

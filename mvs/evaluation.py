@@ -3,7 +3,10 @@
 Figures (over the pixels whose ground truth is valid, i.e. finite and > 0):
 
 - ``abs_rel``: mean of ``|d - gt| / gt``;
-- ``within_1``, ``within_2``, ``within_5``: shares of pixels with a relative error below 1 %, 2 %, 5 %;
+- ``within_1``, ``within_2``, ``within_5``, ``within_10``: shares of pixels with a relative error below
+  1 %, 2 %, 5 %, 10 % (10 %: the robust figure on sensor ground truth such as 7-Scenes');
+- ``abs_rel_capped``: mean of ``min(|d - gt| / gt, 1)`` (the per-pixel cap of PatchmatchNet-style tables,
+  so that a few wild pixels do not dominate);
 - ``coverage``: share of pixels with a prediction.
 
 A missing prediction (depth <= 0 or not finite, e.g. a plane-sweep pixel that no source view sees) counts as
@@ -41,7 +44,7 @@ from mvs.io.pfm import read_pfm
 from mvs.model.checkpoint import load_model
 from mvs.scene import CAM_DIR, GT_DEPTH_DIR, IMAGE_DIR, PAIR_FILE, Scene, load_scene, prepare_view
 
-THRESHOLDS = (0.01, 0.02, 0.05)
+THRESHOLDS = (0.01, 0.02, 0.05, 0.10)
 """Relative error thresholds of the ``within_*`` figures."""
 
 NCC_LABEL = "ncc"
@@ -56,12 +59,14 @@ class DepthScores:
         covered: of those, pixels with a prediction.
         rel_sum: sum of the relative errors (1 for a missing prediction).
         below: numbers of pixels with a relative error below each of :data:`THRESHOLDS`.
+        rel_capped_sum: sum of the relative errors capped at 1 per pixel.
     """
 
     pixels: int = 0
     covered: int = 0
     rel_sum: float = 0.0
     below: tuple[int, ...] = (0,) * len(THRESHOLDS)
+    rel_capped_sum: float = 0.0
 
     def __add__(self, other: DepthScores) -> DepthScores:
         return DepthScores(
@@ -69,12 +74,18 @@ class DepthScores:
             self.covered + other.covered,
             self.rel_sum + other.rel_sum,
             tuple(a + b for a, b in zip(self.below, other.below, strict=True)),
+            self.rel_capped_sum + other.rel_capped_sum,
         )
 
     @property
     def abs_rel(self) -> float:
         """Mean relative error; NaN without pixels."""
         return self.rel_sum / self.pixels if self.pixels else math.nan
+
+    @property
+    def abs_rel_capped(self) -> float:
+        """Mean relative error with each pixel's error capped at 1; NaN without pixels."""
+        return self.rel_capped_sum / self.pixels if self.pixels else math.nan
 
     @property
     def coverage(self) -> float:
@@ -87,9 +98,10 @@ class DepthScores:
         return self.below[THRESHOLDS.index(threshold)] / self.pixels if self.pixels else math.nan
 
     def figures(self) -> dict[str, float]:
-        """``abs_rel``, ``within_1``, ``within_2``, ``within_5`` and ``coverage`` (NaN without pixels)."""
+        """``abs_rel``, ``within_1`` .. ``within_10``, ``abs_rel_capped``, ``coverage`` (NaN without pixels)."""
         out = {"abs_rel": self.abs_rel}
         out.update({_within_key(t): self.within(t) for t in THRESHOLDS})
+        out["abs_rel_capped"] = self.abs_rel_capped
         out["coverage"] = self.coverage
         return out
 
@@ -98,7 +110,7 @@ def _within_key(threshold: float) -> str:
     return f"within_{round(threshold * 100):d}"
 
 
-FIGURES = ("abs_rel", *(_within_key(t) for t in THRESHOLDS), "coverage")
+FIGURES = ("abs_rel", *(_within_key(t) for t in THRESHOLDS), "abs_rel_capped", "coverage")
 """The names of the figures, in table order."""
 
 
@@ -125,6 +137,7 @@ def depth_scores(depth: np.ndarray, gt: np.ndarray) -> DepthScores:
         covered=int(predicted.sum()),
         rel_sum=float(rel.sum()),
         below=tuple(int((rel < t).sum()) for t in THRESHOLDS),
+        rel_capped_sum=float(np.minimum(rel, 1.0).sum()),
     )
 
 
@@ -479,3 +492,47 @@ def evaluate(
             )
             table.results.append(SceneResult(scene.root, label, tuple(seen), scores, seconds))
     return table
+
+
+CONFIDENCE_BINS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0001)
+"""Edges of the confidence bins of :func:`reliability`."""
+
+
+@dataclass
+class ReliabilityTable:
+    """Per confidence bin: pixels and how many are within each of :data:`THRESHOLDS` (sums; they add up).
+
+    Attributes:
+        edges: (B + 1,) bin edges. pixels: (B,) pixels with ground truth per bin.
+        within: (B, T) pixels per bin with a relative error below each threshold.
+    """
+
+    edges: tuple[float, ...] = CONFIDENCE_BINS
+    pixels: np.ndarray = field(default_factory=lambda: np.zeros(len(CONFIDENCE_BINS) - 1, dtype=np.int64))
+    within: np.ndarray = field(default_factory=lambda: np.zeros((len(CONFIDENCE_BINS) - 1, len(THRESHOLDS)),
+                                                                dtype=np.int64))
+
+    def add(self, confidence: np.ndarray, depth: np.ndarray, gt: np.ndarray) -> None:
+        """Count one view: (H, W) confidence, predicted depth and ground truth (<= 0 = unknown)."""
+        check_shape(confidence, "H W", "confidence")
+        check_shape(depth, "H W", "depth", {"H": confidence.shape[0], "W": confidence.shape[1]})
+        check_shape(gt, "H W", "gt", {"H": confidence.shape[0], "W": confidence.shape[1]})
+        valid = np.isfinite(gt) & (gt > 0)
+        pred, ref = depth[valid].astype(np.float64), gt[valid].astype(np.float64)
+        rel = np.where(np.isfinite(pred) & (pred > 0), np.abs(pred - ref) / ref, 1.0)
+        b = np.clip(np.digitize(confidence[valid], self.edges) - 1, 0, len(self.edges) - 2)
+        self.pixels += np.bincount(b, minlength=len(self.pixels))
+        for t, threshold in enumerate(THRESHOLDS):
+            self.within[:, t] += np.bincount(b, weights=rel < threshold, minlength=len(self.pixels)).astype(np.int64)
+
+    def shares(self, threshold: float = 0.01) -> np.ndarray:
+        """(B,) share of each bin's pixels within ``threshold`` (NaN for an empty bin)."""
+        require(threshold in THRESHOLDS, ConfigError, f"threshold must be one of {THRESHOLDS}, got {threshold}")
+        t = THRESHOLDS.index(threshold)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(self.pixels > 0, self.within[:, t] / np.maximum(self.pixels, 1), np.nan)
+
+    def is_monotonic(self, threshold: float = 0.01, min_pixels: int = 100) -> bool:
+        """Whether the share within ``threshold`` rises with the confidence over bins of >= ``min_pixels``."""
+        shares = self.shares(threshold)[self.pixels >= min_pixels]
+        return bool(np.all(np.diff(shares) >= 0))
