@@ -1,5 +1,14 @@
 # The nr2 API (CPU). Build from the repository root:
 #   docker build -f docker/api.Dockerfile -t nr2-api .
+
+# The web dashboard (service/web, locked npm packages) built into /dashboard, served by the API at /.
+FROM node:20-slim AS dashboard
+WORKDIR /src/web
+COPY service/web/package.json service/web/package-lock.json ./
+RUN npm ci --no-audit --no-fund --loglevel=error
+COPY service/web/ ./
+RUN npm run build && test -f ../dashboard/index.html
+
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
@@ -18,6 +27,7 @@ COPY service ./service
 COPY worker ./worker
 COPY nr2_cli ./nr2_cli
 COPY nr2_client ./nr2_client
+COPY --from=dashboard /src/dashboard ./service/dashboard
 RUN pip install . && mkdir -p /var/lib/nr2 && chown nr2 /var/lib/nr2
 USER nr2
 ENV NR2_DATA_DIR=/var/lib/nr2 NR2_HOST=0.0.0.0 NR2_PORT=8000
