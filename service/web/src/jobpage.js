@@ -39,6 +39,17 @@ function metricsSection(m) {
   return parts;
 }
 
+/** Structure-from-motion progress of a job of photos without cameras (api_schemas SfmStatus). */
+function sfmText(s) {
+  const parts = [s.step, `features ${s.features_done} / ${s.photos} photos`];
+  if (s.verified_pairs !== null) parts.push(`${s.verified_pairs} verified pairs`);
+  parts.push(`${s.registered} / ${s.photos} photos registered`);
+  if (s.points !== null) parts.push(`${s.points} sparse points`);
+  if (s.unregistered.length) parts.push(`not registered: ${s.unregistered.join(", ")}`);
+  if (s.dropped.length) parts.push(`dropped: ${s.dropped.join(", ")}`);
+  return [...parts, ...s.warnings].join(" · ");
+}
+
 export function renderJob(root, jobId, navigate) {
   const head = el("div.job-head");
   const bar = progressBar(0);
@@ -94,6 +105,7 @@ export function renderJob(root, jobId, navigate) {
       parameters: Object.entries(j.params).map(([k, v]) => `${k}=${v === null ? "all" : v}`).join(" "),
       expires: formatTime(j.expires_at),
     };
+    if (j.sfm) items["structure from motion"] = sfmText(j.sfm);
     facts.replaceChildren(...Object.entries(items).flatMap(([k, v]) => [el("dt", { text: k }), el("dd", { "data-fact": k, text: v })]));
     if (j.error) facts.append(el("dt", { text: "error" }), el("dd.error", { text: j.error }));
   };

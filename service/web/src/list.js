@@ -80,8 +80,9 @@ export function renderList(root) {
     );
     const update = (j) => {
       cells.status.replaceChildren(statusBadge(j.status), j.cancel_requested && !TERMINAL.includes(j.status) ? " (cancel requested)" : "");
-      cells.stage.textContent = j.stage;
-      cells.views.textContent = `${j.views_done} / ${j.views_total}`;
+      const sfm = j.sfm && j.stage === "sfm" ? j.sfm : null; // photos without cameras: as the CLI shows it
+      cells.stage.textContent = sfm ? `sfm ${sfm.step}` : j.stage;
+      cells.views.textContent = sfm ? `photos ${sfm.registered} / ${sfm.photos}` : `${j.views_done} / ${j.views_total}`;
       cells.eta.textContent = j.status === "running" ? formatSeconds(j.eta_seconds) : "–";
       bar.set(j.percent);
       cells.actions.replaceChildren(...jobActions(j, () => refresh()));

@@ -2,7 +2,7 @@
 // GET /options (defaults, limits, descriptions), the server's checks run here first, then the upload
 // with its progress, file by file, resuming an interrupted upload of the same scene.
 import { getJson } from "./api.js";
-import { ARCHIVE, SceneProblem, archiveEntries, checkScene, droppedEntries, sceneFiles } from "./scene.js";
+import { ARCHIVE, SceneProblem, archiveEntries, checkScene, droppedEntries, isPhotoScene, sceneFiles } from "./scene.js";
 import { el, formatBytes, progressBar, showProblem } from "./ui.js";
 import { submitArchive, submitFiles } from "./upload.js";
 
@@ -114,6 +114,7 @@ export async function renderNewJob(root, navigate) {
   const limits = options.limits;
 
   const choose = async (label, getEntries, archive = null) => {
+    delete summary.dataset.kind;
     checks.textContent = "";
     checks.className = "checks";
     try {
@@ -127,7 +128,10 @@ export async function renderNewJob(root, navigate) {
         chosen = { label, files, leftOut };
         const images = files.filter((f) => f.path.startsWith("images/")).length;
         const bytes = files.reduce((s, f) => s + f.size, 0);
-        summary.textContent = `${label}: ${files.length} files, ${images} views, ${formatBytes(bytes)}` + (leftOut.length ? `; not sent (not part of a scene): ${leftOut.slice(0, 5).join(", ")}${leftOut.length > 5 ? " …" : ""}` : "");
+        const photos = isPhotoScene(files);
+        summary.dataset.kind = photos ? "photos" : "mvsnet";
+        const what = photos ? `${images} photos without cameras (the job runs structure from motion first)` : `${images} views`;
+        summary.textContent = `${label}: ${files.length} files, ${what}, ${formatBytes(bytes)}` + (leftOut.length ? `; not sent (not part of a scene): ${leftOut.slice(0, 5).join(", ")}${leftOut.length > 5 ? " …" : ""}` : "");
       }
       submit.disabled = false;
     } catch (exc) {
@@ -157,7 +161,7 @@ export async function renderNewJob(root, navigate) {
         }
       },
     },
-    el("p", { text: "Drop a scene folder (images/, cams/, pair.txt) or an archive of one here" }),
+    el("p", { text: "Drop a scene folder (images/, cams/, pair.txt), a folder of 3 or more photos without cameras (structure from motion runs first), or an archive of one here" }),
     el("div.pickers", {}, el("label", {}, "or pick a folder ", folderInput), el("label", {}, "or an archive ", archiveInput)),
   );
   folderInput.addEventListener("change", () => {
@@ -177,8 +181,10 @@ export async function renderNewJob(root, navigate) {
     try {
       params = form.read();
       if (chosen.files) {
-        const { views, selected } = await checkScene(chosen.files, limits, params.views || null);
-        checks.textContent = `checked here: ${views} views, ${selected} to reconstruct; the server's limits hold`;
+        const { views, selected, photos } = await checkScene(chosen.files, limits, params.views || null);
+        checks.textContent = photos
+          ? `checked here: ${views} photos without cameras; the job runs structure from motion first, then reconstructs the photos it places; the server's limits hold`
+          : `checked here: ${views} views, ${selected} to reconstruct; the server's limits hold`;
       }
     } catch (exc) {
       checks.className = "checks bad";

@@ -1,16 +1,23 @@
 // A scene chosen in the browser (a dropped folder, an archive, picked files), checked here with the
 // rules the server applies (service/uploads.py and mvs/scene.py) before any byte is sent: scene file
 // names, safe paths, content matching the extension, the layout (images, cameras, pair file), the
-// pair file's syntax and views, the views filter, and the upload limits of GET /options.
+// pair file's syntax and views, the views filter, and the upload limits of GET /options. A scene
+// without cams/ and pair.txt is photos without cameras (service/jobs.py validate_photos): photos
+// only, at least 3, no views filter; photos directly in the folder are sent as images/NAME, as the CLI does.
 import { unzipSync } from "fflate";
 
 export const SCENE_NAMES = [
   [/^images\/\d{8}\.(jpg|jpeg|png)$/i, "images/{id:08d}.jpg|jpeg|png"],
+  [/^images\/[A-Za-z0-9][A-Za-z0-9._+-]{0,200}\.(jpg|jpeg|png)$/i, "images/NAME.jpg|jpeg|png (photos without cameras)"],
   [/^cams\/\d{8}_cam\.txt$/, "cams/{id:08d}_cam.txt"],
   [/^pair\.txt$/, "pair.txt"],
   [/^gt_depths\/\d{8}\.pfm$/, "gt_depths/{id:08d}.pfm"],
   [/^gt_points\.ply$/, "gt_points.ply"],
 ];
+// Photos without cameras (mvs/sfm/photos.py PHOTO_NAME, MIN_PHOTOS): the worker runs structure from motion.
+const PHOTO = /\.(jpg|jpeg|png)$/i;
+const PHOTO_NAME = /^[A-Za-z0-9][A-Za-z0-9._+-]{0,200}\.(jpg|jpeg|png)$/i;
+const MIN_PHOTOS = 3;
 const JUNK = /(^|\/)(__MACOSX\/.*|\.DS_Store|Thumbs\.db|desktop\.ini|\._[^/]*)$/;
 const MAGIC = [
   [/\.(jpg|jpeg)$/i, [[0xff, 0xd8, 0xff]], "a JPEG image"],
@@ -52,11 +59,30 @@ export function sceneFiles(entries) {
   }
   if (problems.length) throw new SceneProblem(problems.join("\n"));
   const root = commonRoot(kept.map((e) => e.path));
+  const paths = kept.map((e) => (root ? e.path.slice(root.length) : e.path));
+  // Photos without cameras may lie directly in the folder (mvs/sfm/photos.py photo_folder): sent as
+  // images/NAME, and images/ is then left out, as the CLI does.
+  const photos = !paths.some((p) => p.startsWith("cams/") || p === "pair.txt");
+  const ownPhotos = photos && paths.some((p) => !p.includes("/") && PHOTO.test(p));
+  if (photos) {
+    const folder = ownPhotos ? "" : "images/";
+    const bad = paths.filter((p) => p.startsWith(folder) && !p.slice(folder.length).includes("/") && PHOTO.test(p) && !PHOTO_NAME.test(p.slice(folder.length)));
+    if (bad.length) {
+      throw new SceneProblem(
+        `${ownPhotos ? "the folder" : "images"}: photo name(s) ${bad.slice(0, 10).join(", ")} are not accepted; use letters, digits and '._+-' only, ending in .jpg, .jpeg or .png`,
+      );
+    }
+  }
   const files = [];
   const leftOut = [];
   const seen = new Set();
-  for (const e of kept) {
-    const path = root ? e.path.slice(root.length) : e.path;
+  for (const [i, e] of kept.entries()) {
+    let path = paths[i];
+    if (ownPhotos && path.startsWith("images/")) {
+      leftOut.push(path);
+      continue;
+    }
+    if (ownPhotos && !path.includes("/") && PHOTO.test(path)) path = "images/" + path;
     if (SCENE_NAMES.some(([re]) => re.test(path))) {
       if (seen.has(path)) throw new SceneProblem(`${path} appears twice`);
       seen.add(path);
@@ -130,8 +156,24 @@ function checkCam(text, path) {
   rows(ki, 3, 3);
 }
 
-/** Check a scene's files against the server's rules and limits. Returns {views, selected}.
- * Throws SceneProblem listing what is wrong. */
+/** Photos without cameras (service/jobs.py validate_photos), after the limits and the leading bytes. */
+function checkPhotos(files, photos, problems, viewsFilter) {
+  const others = files.filter((f) => !f.path.startsWith("images/")).map((f) => f.path);
+  if (others.length) {
+    problems.push(
+      `a scene without cameras (no cams/ or pair.txt) may hold only photos in images/; found ${others.slice(0, 5).join(", ")}: add the cameras and pair.txt, or remove these files`,
+    );
+  }
+  if (viewsFilter) problems.push("params.views cannot be used with photos without cameras: view ids are given after structure from motion");
+  if (photos.length < MIN_PHOTOS) {
+    problems.push(`images: found ${photos.length} JPEG/PNG photo(s); structure from motion needs at least ${MIN_PHOTOS} overlapping photos of the scene`);
+  }
+  if (problems.length) throw new SceneProblem(problems.join("\n"));
+  return { views: photos.length, selected: photos.length, photos: true };
+}
+
+/** Check a scene's files against the server's rules and limits. Returns {views, selected, photos}
+ * (photos: true for photos without cameras). Throws SceneProblem listing what is wrong. */
 export async function checkScene(files, limits, viewsFilter) {
   const problems = [];
   const total = files.reduce((s, f) => s + f.size, 0);
@@ -145,7 +187,8 @@ export async function checkScene(files, limits, viewsFilter) {
   }
   if (files.length > limits.max_files) problems.push(`${files.length} files (the server accepts ${limits.max_files})`);
   if (total > limits.max_upload_bytes) problems.push(`${total} bytes (the server accepts ${limits.max_upload_bytes})`);
-  if (images.size > limits.max_views) problems.push(`${images.size} views (the server accepts ${limits.max_views})`);
+  const imageFiles = files.filter((f) => f.path.startsWith("images/"));
+  if (imageFiles.length > limits.max_views) problems.push(`${imageFiles.length} views (the server accepts ${limits.max_views})`);
   const big = files.filter((f) => f.size > limits.max_file_bytes);
   if (big.length) problems.push(`${big[0].path} has ${big[0].size} bytes (the server accepts ${limits.max_file_bytes} per file)`);
   if (problems.length) throw new SceneProblem("the scene has " + problems.join("; ") + "; nothing was sent");
@@ -157,6 +200,7 @@ export async function checkScene(files, limits, viewsFilter) {
     if (!rule[1].some((magic) => magic.every((b, i) => bytes[i] === b))) problems.push(`${f.path}: not ${rule[2]}`);
   }
   const pairFile = files.find((f) => f.path === "pair.txt");
+  if (isPhotoScene(files)) return checkPhotos(files, imageFiles, problems, viewsFilter);
   if (!images.size) problems.push("images/: images folder (images/{id:08d}.jpg|png) is missing; not an MVSNet scene");
   if (!cams.size) problems.push("cams/: cameras folder (cams/{id:08d}_cam.txt) is missing; not an MVSNet scene");
   if (!pairFile) problems.push("pair.txt: pair file (pair.txt) is missing; not an MVSNet scene");
@@ -258,6 +302,11 @@ export async function droppedEntries(items) {
   const entries = [...items].map((item) => item.webkitGetAsEntry && item.webkitGetAsEntry()).filter(Boolean);
   for (const entry of entries) await walk(entry, "");
   return out;
+}
+
+/** True when the scene's files are photos without cameras (no cams/, no pair.txt): structure from motion runs first. */
+export function isPhotoScene(files) {
+  return files.some((f) => f.path.startsWith("images/")) && !files.some((f) => f.path.startsWith("cams/") || f.path === "pair.txt");
 }
 
 export async function sha256Hex(blob) {
