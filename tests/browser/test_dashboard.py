@@ -142,7 +142,9 @@ def test_form_is_generated_from_options(browser, server) -> None:
     for name, value in options["defaults"].items():
         field = css(browser, f"#param-{name}")
         assert field, f"no form field for parameter {name}"
-        if isinstance(value, int):
+        if isinstance(value, bool):
+            assert field[0].get_attribute("type") == "checkbox" and field[0].is_selected() == value
+        elif isinstance(value, int):
             assert field[0].get_attribute("value") == str(value)
             prop = options["params_schema"]["properties"][name]
             assert field[0].get_attribute("min") == str(prop["minimum"])

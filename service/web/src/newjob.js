@@ -32,6 +32,9 @@ function paramsForm(options) {
       input = el("select", { id, name }, main.enum.map((v) => el("option", { value: v, text: v })));
       input.value = def;
       read = () => input.value;
+    } else if (main.type === "boolean") {
+      input = el("input", { id, name, type: "checkbox", checked: def === true });
+      read = () => input.checked;
     } else if (main.type === "integer" || main.type === "number") {
       input = el("input", { id, name, type: "number", step: main.type === "integer" ? 1 : "any", min: main.minimum, max: main.maximum, value: def ?? "" });
       limits = `${main.minimum ?? "−∞"} … ${main.maximum ?? "∞"}`;
