@@ -32,12 +32,20 @@ def view_of(path: str) -> tuple[str, int] | None:
 
 
 def check_view_files(entries: list[FileEntry]) -> None:
-    """Refuse ground-truth depth maps for views the scene has no image of (cameras without an image
-    are refused by the engine's loader, naming both).
+    """Refuse images not named by view id (a photo name is for scenes without cameras) and
+    ground-truth depth maps for views the scene has no image of (cameras without an image are refused
+    by the engine's loader, naming both).
 
     Raises:
         InvalidScene: naming the files and the views.
     """
+    unnamed = [e.path for e in entries if e.path.startswith("images/") and view_of(e.path) is None]
+    if unnamed:
+        shown = ", ".join(unnamed[:5]) + (f" and {len(unnamed) - 5} more" if len(unnamed) > 5 else "")
+        raise InvalidScene(
+            f"{shown}: a scene with cameras (cams/, pair.txt) names its images by view id "
+            "(images/{id:08d}.jpg|png); rename them, or send photos alone, without cams/ and pair.txt"
+        )
     images = {view_of(e.path)[1] for e in entries if e.path.startswith("images/")}  # type: ignore[index]
     stray = [e.path for e in entries if e.path.startswith("gt_depths/") and view_of(e.path)[1] not in images]  # type: ignore[index]
     if stray:

@@ -109,3 +109,14 @@ def test_a_photo_scene_with_views_or_too_few_photos_is_refused_here(browser, ser
     assert "cams/" not in text, "a photo scene is not an MVSNet scene missing its cameras"
     text = local_refusal(browser, server, noise_photos(tmp_path / "two", 2))
     assert "images: found 2 JPEG/PNG photo(s); structure from motion needs at least 3" in text
+
+
+def test_a_photo_name_beside_cameras_is_refused_here(browser, server, scene, tmp_path) -> None:
+    import shutil
+
+    mixed = tmp_path / "mixed"
+    shutil.copytree(scene, mixed)
+    noise_photos(tmp_path / "extra", 1)
+    shutil.copy(tmp_path / "extra" / "IMG_0000.png", mixed / "images" / "IMG_0000.png")
+    text = local_refusal(browser, server, mixed)
+    assert "images/IMG_0000.png: a scene with cameras (cams/, pair.txt) names its images by view id" in text, text

@@ -113,6 +113,12 @@ CASES: list[tuple[str, Callable[[Path], bytes], int, str]] = [
         422,
         "not a file of an MVSNet scene",
     ),
+    (
+        "photo name beside cameras",
+        lambda t: zip_bytes(_scene(t) | {"images/IMG_0001.png": PNG}),
+        422,
+        "images/IMG_0001.png: a scene with cameras (cams/, pair.txt) names its images by view id",
+    ),
     ("too many views", lambda t: zip_bytes(_scene(t, views=9)), 422, "9 images, more than the limit of 8 views"),
     ("duplicate member", lambda t: _duplicate_zip(_scene(t)), 422, "appears twice"),
 ]

@@ -204,6 +204,11 @@ export async function checkScene(files, limits, viewsFilter) {
   if (!images.size) problems.push("images/: images folder (images/{id:08d}.jpg|png) is missing; not an MVSNet scene");
   if (!cams.size) problems.push("cams/: cameras folder (cams/{id:08d}_cam.txt) is missing; not an MVSNet scene");
   if (!pairFile) problems.push("pair.txt: pair file (pair.txt) is missing; not an MVSNet scene");
+  const unnamed = imageFiles.filter((f) => !/^images\/\d{8}\./.test(f.path)).map((f) => f.path);
+  if (unnamed.length) {
+    const shown = unnamed.slice(0, 5).join(", ") + (unnamed.length > 5 ? ` and ${unnamed.length - 5} more` : "");
+    problems.push(`${shown}: a scene with cameras (cams/, pair.txt) names its images by view id (images/{id:08d}.jpg|png); rename them, or send photos alone, without cams/ and pair.txt`);
+  }
   if (problems.length) throw new SceneProblem(problems.join("\n"));
 
   for (const [id, list] of images) {
