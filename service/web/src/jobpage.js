@@ -79,6 +79,7 @@ export function renderJob(root, jobId, navigate) {
   root.replaceChildren(section);
   const shownViews = new Set();
   let inputs = null; // path -> file
+  let artifactNames = []; // the job's artifacts, as last listed
   let job = null;
   let finished = false;
   let viewer = null;
@@ -119,11 +120,14 @@ export function renderJob(root, jobId, navigate) {
   const imageOf = async (viewId) => {
     const files = await loadInputs();
     const path = [...files.keys()].find((p) => p.startsWith(`images/${pad(viewId)}.`));
-    if (!path) return el("p.muted", { text: "no input image" });
-    const { url } = await objectUrl(`/jobs/${jobId}/inputs/${path}`);
+    // Photos without cameras: the view's image is the SfM scene's undistorted photo (artifact sfm/images/).
+    const sfm = path ? null : artifactNames.find((n) => n.startsWith(`sfm/images/${pad(viewId)}.`));
+    if (!path && !sfm) return el("p.muted", { text: "no input image" });
+    const { url } = await objectUrl(path ? `/jobs/${jobId}/inputs/${path}` : `/jobs/${jobId}/artifacts/${sfm}`);
     const img = el("img.input", { src: url, alt: `input image of view ${viewId}` });
     await img.decode().catch(() => {});
-    return el("figure.map-figure", { "data-kind": "image" }, img, el("div.scale"), el("figcaption", { text: `input ${path}` }));
+    const caption = path ? `input ${path}` : `${sfm} (undistorted by structure from motion)`;
+    return el("figure.map-figure", { "data-kind": "image" }, img, el("div.scale"), el("figcaption", { text: caption }));
   };
 
   const showView = async (viewId) => {
@@ -156,6 +160,7 @@ export function renderJob(root, jobId, navigate) {
       if (!(exc instanceof ApiError && exc.status === 404)) showProblem(exc);
       return [];
     }
+    artifactNames = list.map((a) => a.name);
     const ids = [...new Set(list.filter((a) => a.kind === "depth" && a.view_id !== null).map((a) => a.view_id))].sort((a, b) => a - b);
     for (const id of ids) await showView(id);
     downloads.replaceChildren(
