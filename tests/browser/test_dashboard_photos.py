@@ -3,9 +3,10 @@ pair.txt) passes the page's own checks as a photo scene, is sent as images/NAME 
 server, whose job runs structure from motion first; a views parameter, or fewer than 3 photos, is
 refused by the page before anything is sent.
 
-The photos are noise, so structure from motion fails fast (no photo registers): the job is short,
-and its failure shows the sfm stage and its progress on the job page. Same server and browser as
-test_dashboard.py (session fixtures of conftest.py).
+Noise photos make structure from motion fail fast (no photo registers), which is enough to see the
+sfm progress on the job page; one full job on the photos of a small synthetic scene (cameras not
+sent, depth at max_dim 64) shows the finished SfM and each view's undistorted photo. Same server and
+browser as test_dashboard.py (session fixtures of conftest.py).
 """
 
 from __future__ import annotations
@@ -18,6 +19,9 @@ from PIL import Image
 from test_dashboard import api_json, css, wait_for
 
 pytestmark = pytest.mark.browser
+
+PHOTO_JOB_VIEWS = 6
+"""Photos of the full photo job (structure from motion, then depth at max_dim 64)."""
 
 
 def noise_photos(folder: Path, count: int) -> Path:
@@ -120,3 +124,36 @@ def test_a_photo_name_beside_cameras_is_refused_here(browser, server, scene, tmp
     shutil.copy(tmp_path / "extra" / "IMG_0000.png", mixed / "images" / "IMG_0000.png")
     text = local_refusal(browser, server, mixed)
     assert "images/IMG_0000.png: a scene with cameras (cams/, pair.txt) names its images by view id" in text, text
+
+
+def test_a_photo_job_runs_sfm_then_shows_its_views(browser, server, tmp_path) -> None:
+    """Photos of a synthetic scene (its cameras not sent) through the form, to the end: the job page
+    shows the finished structure from motion and each view's undistorted photo beside its depth map."""
+    from mvs.synth import generate_scene
+
+    truth = generate_scene(tmp_path / "truth", 3, kind="object", views=PHOTO_JOB_VIEWS, size=(480, 384))
+    folder = tmp_path / "garden" / "images"
+    folder.mkdir(parents=True)
+    for k, path in enumerate(sorted((truth / "images").iterdir())):
+        with Image.open(path) as image:
+            image.convert("RGB").save(folder / f"IMG_{k:04d}.JPG", quality=92)
+    open_new_job(browser, server)
+    for name, value in {"num_depth": 16, "max_dim": 64, "sfm_max_dim": 640}.items():
+        field = css(browser, f"#param-{name}")[0]
+        field.clear()
+        field.send_keys(str(value))
+    assert "photos without cameras" in pick_folder(browser, folder.parent)
+    css(browser, "#submit")[0].click()
+    wait_for(lambda: "#/jobs/" in browser.current_url or refused(browser), "the job page")
+    ended = "section.job[data-status='succeeded'], section.job[data-status='failed']"
+    status = wait_for(lambda: css(browser, ended), "the job to end")[0].get_attribute("data-status")
+    job_id = browser.current_url.split("#/jobs/")[1]
+    assert status == "succeeded", api_json(server, f"/jobs/{job_id}")
+    fact = css(browser, "dd[data-fact='structure from motion']")[0].text
+    assert fact.startswith("done") and f"{PHOTO_JOB_VIEWS} / {PHOTO_JOB_VIEWS} photos registered" in fact, fact
+    cards = wait_for(lambda: len(css(browser, ".view-card[data-loaded='true']")) == PHOTO_JOB_VIEWS, "the view cards")
+    assert cards
+    captions = [c.text for c in css(browser, "figure[data-kind='image'] figcaption")]
+    assert len(captions) == PHOTO_JOB_VIEWS and all(c.startswith("sfm/images/") for c in captions), captions
+    widths = [browser.execute_script("return arguments[0].naturalWidth", i) for i in css(browser, "img.input")]
+    assert all(w > 0 for w in widths), widths
