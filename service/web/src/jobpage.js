@@ -39,6 +39,17 @@ function metricsSection(m) {
   return parts;
 }
 
+/** Structure-from-motion progress of a job of photos without cameras (api_schemas SfmStatus). */
+function sfmText(s) {
+  const parts = [s.step, `features ${s.features_done} / ${s.photos} photos`];
+  if (s.verified_pairs !== null) parts.push(`${s.verified_pairs} verified pairs`);
+  parts.push(`${s.registered} / ${s.photos} photos registered`);
+  if (s.points !== null) parts.push(`${s.points} sparse points`);
+  if (s.unregistered.length) parts.push(`not registered: ${s.unregistered.join(", ")}`);
+  if (s.dropped.length) parts.push(`dropped: ${s.dropped.join(", ")}`);
+  return [...parts, ...s.warnings].join(" · ");
+}
+
 export function renderJob(root, jobId, navigate) {
   const head = el("div.job-head");
   const bar = progressBar(0);
@@ -68,6 +79,7 @@ export function renderJob(root, jobId, navigate) {
   root.replaceChildren(section);
   const shownViews = new Set();
   let inputs = null; // path -> file
+  let artifactNames = []; // the job's artifacts, as last listed
   let job = null;
   let finished = false;
   let viewer = null;
@@ -94,6 +106,7 @@ export function renderJob(root, jobId, navigate) {
       parameters: Object.entries(j.params).map(([k, v]) => `${k}=${v === null ? "all" : v}`).join(" "),
       expires: formatTime(j.expires_at),
     };
+    if (j.sfm) items["structure from motion"] = sfmText(j.sfm);
     facts.replaceChildren(...Object.entries(items).flatMap(([k, v]) => [el("dt", { text: k }), el("dd", { "data-fact": k, text: v })]));
     if (j.error) facts.append(el("dt", { text: "error" }), el("dd.error", { text: j.error }));
   };
@@ -107,11 +120,14 @@ export function renderJob(root, jobId, navigate) {
   const imageOf = async (viewId) => {
     const files = await loadInputs();
     const path = [...files.keys()].find((p) => p.startsWith(`images/${pad(viewId)}.`));
-    if (!path) return el("p.muted", { text: "no input image" });
-    const { url } = await objectUrl(`/jobs/${jobId}/inputs/${path}`);
+    // Photos without cameras: the view's image is the SfM scene's undistorted photo (artifact sfm/images/).
+    const sfm = path ? null : artifactNames.find((n) => n.startsWith(`sfm/images/${pad(viewId)}.`));
+    if (!path && !sfm) return el("p.muted", { text: "no input image" });
+    const { url } = await objectUrl(path ? `/jobs/${jobId}/inputs/${path}` : `/jobs/${jobId}/artifacts/${sfm}`);
     const img = el("img.input", { src: url, alt: `input image of view ${viewId}` });
     await img.decode().catch(() => {});
-    return el("figure.map-figure", { "data-kind": "image" }, img, el("div.scale"), el("figcaption", { text: `input ${path}` }));
+    const caption = path ? `input ${path}` : `${sfm} (undistorted by structure from motion)`;
+    return el("figure.map-figure", { "data-kind": "image" }, img, el("div.scale"), el("figcaption", { text: caption }));
   };
 
   const showView = async (viewId) => {
@@ -144,6 +160,7 @@ export function renderJob(root, jobId, navigate) {
       if (!(exc instanceof ApiError && exc.status === 404)) showProblem(exc);
       return [];
     }
+    artifactNames = list.map((a) => a.name);
     const ids = [...new Set(list.filter((a) => a.kind === "depth" && a.view_id !== null).map((a) => a.view_id))].sort((a, b) => a - b);
     for (const id of ids) await showView(id);
     downloads.replaceChildren(
