@@ -34,6 +34,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 DATA = ROOT / "docs" / "benchmarks_data"
 CHECKPOINT = ROOT / "mvs" / "weights" / "nr2net.pt"
+# The stage names of mvs.model.fast_sweep.SECTION_NAMES between the feature net and the WTA, written out
+# rather than imported: this script also runs against a baseline checkout that has no fast_sweep module.
+# tests/test_benchmark_sections.py keeps the two lists equal.
 PROFILE_SECTIONS = (
     "feature net (per view)",
     "warping",
