@@ -46,9 +46,20 @@ def api_json(server: str, path: str) -> dict:
         return json.load(response)
 
 
+def click(driver, selector: str, what: str) -> None:
+    """Click the element ``selector`` names, finding it again if the page re-rendered it in between
+    (a StaleElementReference is retried; a click that happened is never repeated)."""
+
+    def once() -> bool:
+        css(driver, selector)[0].click()
+        return True
+
+    wait_for(once, what)
+
+
 def confirm(driver) -> None:
     wait_for(lambda: driver.execute_script("return document.getElementById('confirm').open"), "the confirmation")
-    css(driver, "#confirm-yes")[0].click()
+    click(driver, "#confirm-yes", "the confirmation's yes")
 
 
 def submit_through_form(driver, server: str, archive: Path, params: dict[str, int], open_page: bool = True) -> str:
@@ -112,10 +123,16 @@ def first_job(browser, server, scene_zip) -> dict:
     browser.execute_script(
         """
         window.__percents = [];
+        window.__heads = [];  // per progress shown: its status, and whether the Cancel button is the same node
         const s = document.querySelector('section.job');
+        const button = () => s.querySelector(".job-actions [data-action='cancel']");
         window.__percents.push(s.dataset.percent);
-        new MutationObserver(() => window.__percents.push(s.dataset.percent))
-          .observe(s, {attributes: true, attributeFilter: ['data-percent']});
+        window.__lastButton = button();
+        new MutationObserver(() => {
+          window.__percents.push(s.dataset.percent);
+          window.__heads.push([s.dataset.status, button() === window.__lastButton]);
+          window.__lastButton = button();
+        }).observe(s, {attributes: true, attributeFilter: ['data-percent']});
         """
     )
     wait_for(
@@ -123,7 +140,9 @@ def first_job(browser, server, scene_zip) -> dict:
         "the job to end",
     )
     percents = [float(p) for p in browser.execute_script("return window.__percents") if p is not None]
-    return {"id": job_id, "percents": percents, "status": css(browser, "section.job")[0].get_attribute("data-status")}
+    heads = [tuple(h) for h in browser.execute_script("return window.__heads")]
+    status = css(browser, "section.job")[0].get_attribute("data-status")
+    return {"id": job_id, "percents": percents, "heads": heads, "status": status}
 
 
 def test_dashboard_lists_jobs_at_root(browser, server) -> None:
@@ -198,6 +217,16 @@ def test_demo_job_reaches_100_percent_live(first_job, server) -> None:
     assert percents[-1] == 100.0
     assert any(0.0 < p < 100.0 for p in percents), f"no progress shown between 0 and 100 %: {percents}"
     assert percents == sorted(percents), f"the percent shown went down: {percents}"
+
+
+def test_job_header_is_not_rebuilt_by_progress(first_job) -> None:
+    """A progress update of the same status keeps the header's buttons (a rebuilt Cancel button loses
+    a click that lands during the update, and made the cancel test flaky)."""
+    heads = first_job["heads"]
+    pairs = [(a, b) for a, b in zip(heads, heads[1:]) if a[0] == b[0]]
+    assert pairs, f"no two progress updates of one status were seen: {heads}"
+    rebuilt = [b for a, b in pairs if not b[1]]
+    assert not rebuilt, f"the header was rebuilt by progress updates of one status: {heads}"
 
 
 def test_job_page_shows_maps_metrics_log_and_downloads(browser, server, first_job, screenshot_dir) -> None:
@@ -320,7 +349,7 @@ def test_upload_resumes_and_cancel_a_second_job(browser, server, scene, scene_zi
     assert api_json(server, f"/jobs/{job_id}")["input"]["files"] == total
     assert browser.execute_script("return localStorage.getItem(arguments[0])", state_key) is None
     wait_for(lambda: css(browser, ".job-actions [data-action='cancel']:not([disabled])"), "the cancel button")
-    css(browser, ".job-actions [data-action='cancel']")[0].click()
+    click(browser, ".job-actions [data-action='cancel']:not([disabled])", "the cancel button")
     confirm(browser)
     wait_for(lambda: css(browser, "section.job")[0].get_attribute("data-status") == "canceled", "the job canceled")
     assert api_json(server, f"/jobs/{job_id}")["status"] == "canceled"
@@ -344,11 +373,11 @@ def test_delete_asks_first(browser, server, first_job) -> None:
     browser.get(server + "/#/?status=canceled")
     row = wait_for(lambda: css(browser, "table.jobs tr[data-job]"), "the canceled job")[0]
     job_id = row.get_attribute("data-job")
-    row.find_element("css selector", "[data-action='delete']").click()
+    click(browser, f"tr[data-job='{job_id}'] [data-action='delete']", "the delete button")
     wait_for(lambda: browser.execute_script("return document.getElementById('confirm').open"), "the confirmation")
-    css(browser, "#confirm-no")[0].click()
+    click(browser, "#confirm-no", "the confirmation's keep")
     assert api_json(server, f"/jobs/{job_id}")["id"] == job_id, "Keep must not delete"
-    css(browser, f"tr[data-job='{job_id}'] [data-action='delete']")[0].click()
+    click(browser, f"tr[data-job='{job_id}'] [data-action='delete']", "the delete button")
     confirm(browser)
     wait_for(lambda: not css(browser, f"tr[data-job='{job_id}']"), "the deleted job to leave the list")
     with pytest.raises(urllib.error.HTTPError) as info:

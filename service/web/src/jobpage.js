@@ -85,12 +85,17 @@ export function renderJob(root, jobId, navigate) {
   let viewer = null;
   let stopped = false;
 
+  let headState = null; // what the header shows: rebuilt only when it changes, so a click is never lost
   const showJob = (j) => {
     job = j;
-    head.replaceChildren(
-      el("h1", {}, "Job ", el("code", { text: j.id }), " ", statusBadge(j.status)),
-      el("div.job-actions", {}, jobActions(j, (gone) => (gone ? navigate("#/") : reload()))),
-    );
+    const state = `${j.status}/${j.cancel_requested}`;
+    if (state !== headState) {
+      headState = state;
+      head.replaceChildren(
+        el("h1", {}, "Job ", el("code", { text: j.id }), " ", statusBadge(j.status)),
+        el("div.job-actions", {}, jobActions(j, (gone) => (gone ? navigate("#/") : reload()))),
+      );
+    }
     bar.set(j.percent);
     section.dataset.status = j.status;
     section.dataset.percent = String(j.percent);

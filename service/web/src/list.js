@@ -78,6 +78,7 @@ export function renderList(root) {
       cells.eta,
       cells.actions,
     );
+    let actionsState = null; // the buttons are rebuilt only when what they offer changes: no lost clicks
     const update = (j) => {
       cells.status.replaceChildren(statusBadge(j.status), j.cancel_requested && !TERMINAL.includes(j.status) ? " (cancel requested)" : "");
       const sfm = j.sfm && j.stage === "sfm" ? j.sfm : null; // photos without cameras: as the CLI shows it
@@ -85,7 +86,11 @@ export function renderList(root) {
       cells.views.textContent = sfm ? `photos ${sfm.registered} / ${sfm.photos}` : `${j.views_done} / ${j.views_total}`;
       cells.eta.textContent = j.status === "running" ? formatSeconds(j.eta_seconds) : "–";
       bar.set(j.percent);
-      cells.actions.replaceChildren(...jobActions(j, () => refresh()));
+      const state = `${j.status}/${j.cancel_requested}`;
+      if (state !== actionsState) {
+        actionsState = state;
+        cells.actions.replaceChildren(...jobActions(j, () => refresh()));
+      }
       tr.dataset.status = j.status;
       tr.dataset.percent = String(j.percent);
     };
