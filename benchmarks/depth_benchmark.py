@@ -142,10 +142,10 @@ def _instrument_reference(model, clock: _Clock) -> None:
         _wrap(model.attention, "forward", clock, "depth attention")
 
 
-def _estimator(model, num_depth: int, views: int, engine: str, compile: bool = False):
+def _estimator(model, num_depth: int, views: int, engine: str, compile: bool = False, precision: str = "fp32"):
     from mvs.inference import DepthEstimator, InferenceOptions
 
-    kw = {"num_depth": num_depth, "num_src": views - 1, "precision": "fp32", "device": "cpu"}
+    kw = {"num_depth": num_depth, "num_src": views - 1, "precision": precision, "device": "cpu"}
     if engine == "new":
         kw["engine"] = "fast"
         kw["compile"] = compile
@@ -167,8 +167,9 @@ def run_view(spec: dict) -> dict:
     srcs = list(range(1, spec["views"]))
     clock = _Clock()
     compile = spec.get("compile", False)
-    est = _estimator(model, spec["num_depth"], spec["views"], engine, compile)
-    warm = _estimator(model, model.cfg.block_size, spec["views"], engine, compile)
+    precision = spec.get("precision", "fp32")
+    est = _estimator(model, spec["num_depth"], spec["views"], engine, compile, precision)
+    warm = _estimator(model, model.cfg.block_size, spec["views"], engine, compile, precision)
     if compile:  # the same compiled stages for the warm-up and the timed view
         warm._fast = est._fast
     for v, (im, cam) in enumerate(zip(images, cams, strict=True)):

@@ -112,6 +112,28 @@ def test_group_norm_nhwc_equals_group_norm() -> None:
     assert torch.equal(group_norm_nhwc(x, norm), norm(x))
 
 
+def test_group_norm_nhwc_under_bf16_autocast_keeps_float32_statistics() -> None:
+    """Under bf16 autocast (the view-weight network's convolutions then give bf16 maps) the statistics are
+    taken in float32 outside autocast (a Gram matrix in bf16 loses the variance of maps whose mean is not
+    small against their spread, as here), and PyTorch's own channels-last GroupNorm is several times slower."""
+    torch.manual_seed(5)
+    norm = torch.nn.GroupNorm(2, 4)
+    with torch.no_grad():
+        norm.weight.uniform_(0.5, 1.5)
+        norm.bias.uniform_(-0.5, 0.5)
+    x = (torch.randn(3, 4, 16, 12) + 2.0).contiguous(memory_format=torch.channels_last)
+    expected = norm.double()(x.double()).float()
+    norm.float()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        for inp in (x, x.bfloat16()):
+            out = group_norm_nhwc(inp, norm)
+            assert out.dtype == inp.dtype and out.is_contiguous(memory_format=torch.channels_last)
+            # a bf16 input is compared with the normalisation of that (rounded) input
+            ref = norm.double()(inp.double()).float() if inp.dtype == torch.bfloat16 else expected
+            norm.float()
+            assert torch.allclose(out.float(), ref, atol=0.02 if inp.dtype == torch.bfloat16 else 1e-4)
+
+
 def test_lstm_pointwise_matches_the_cell_update() -> None:
     torch.manual_seed(5)
     from mvs.model.convlstm import ConvLSTMCell

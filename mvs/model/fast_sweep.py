@@ -247,6 +247,11 @@ class FastSweep:
                                                                                                    *w.shape[2:])
             self.att_gate_w = self._fmt(torch.cat([head, w[:, C * S :]], dim=1).clone())
 
+    @property
+    def _memory(self) -> torch.memory_format:
+        """The memory format of new buffers (allocated in it: converting an empty tensor is a full copy)."""
+        return torch.channels_last if self.channels_last else torch.contiguous_format
+
     def _fmt(self, x: torch.Tensor) -> torch.Tensor:
         return _cl(x) if self.channels_last else x.contiguous()
 
@@ -289,16 +294,19 @@ class FastSweep:
         """Negated view-weighted cost maps -C(d) of a block, (B P, C, H, W), from (B, N, C, P, H, W) warped features."""
         P = warped.shape[3]
         C, H, W = warped.shape[2], warped.shape[4], warped.shape[5]
-        ref = ref_feat.float().unsqueeze(1)  # (B, 1, C, H, W)
+        # (B, 1, C, H, W), NCHW like the warped features: with two of the subtraction's three operands
+        # row-major it walks along rows, not along channels strided by a whole block (measured 5x slower)
+        ref = ref_feat.float().contiguous().unsqueeze(1)
         # The squared differences go straight into the (B, N, P) batch layout of the view-weight network
-        # (channels-last when enabled): the subtraction does the layout change in the same pass.
-        sq = torch.empty(B * N * P, C, H, W, device=warped.device, dtype=torch.float32)
-        sq = self._fmt(sq)
+        # (channels-last when enabled): the subtraction does the layout change in the same pass. They stay
+        # float32 under autocast too (measured: writing them as bf16 costs more in conversion than it saves).
+        sq = torch.empty(B * N * P, C, H, W, device=warped.device, dtype=torch.float32, memory_format=self._memory)
         sq6 = sq.view(B, N, P, C, H, W) if not self.channels_last else _as6(sq, B, N, P)
         for n in range(N):
             torch.sub(warped[:, n].transpose(1, 2), ref, out=sq6[:, n])
         sq.square_()
-        weight = self._view_weight(sq)  # (BNP, 1, H, W)
+        # (BNP, 1, H, W); float32 for the weighted sum (mixed-dtype broadcasts take a slow path on CPU)
+        weight = self._view_weight(sq).float()
         weight = (weight.view(B, N, P, 1, H, W) if not self.channels_last else _as6(weight, B, N, P)).add_(1.0)
         total = sq6[:, 0].mul(weight[:, 0])
         for n in range(1, N):
@@ -371,7 +379,8 @@ class FastSweep:
                         x = part
                     else:
                         if x is None:
-                            x = self._fmt(part.new_empty(B * P, C, H, W))
+                            x = torch.empty(B * P, C, H, W, dtype=part.dtype, device=part.device,
+                                            memory_format=self._memory)
                         p = part.shape[0] // B
                         xs = x.view(B, P, C, H, W) if not self.channels_last else _as5(x, B, P)
                         ps = part.view(B, p, C, H, W) if not self.channels_last else _as5(part, B, p)
@@ -497,8 +506,14 @@ def group_norm_nhwc(x: torch.Tensor, norm: nn.GroupNorm) -> torch.Tensor:
     """
     N, C, H, W = x.shape
     G = norm.num_groups
-    if not x.is_contiguous(memory_format=torch.channels_last) or x.dtype != torch.float32 or C > 16:
+    if not x.is_contiguous(memory_format=torch.channels_last) or C > 16:
         return norm(x)
+    if x.dtype != torch.float32 or torch.is_autocast_enabled(x.device.type):
+        # Reduced precision: the statistics and the map in float32, outside autocast (which would run the
+        # Gram matrix in bf16, losing the variance's precision, behind two extra casts).
+        with torch.autocast(x.device.type, enabled=False):
+            out = group_norm_nhwc(x.float().contiguous(memory_format=torch.channels_last), norm)
+        return out.to(x.dtype)
     view = x.permute(0, 2, 3, 1).reshape(N, H * W, C)
     s1 = view.sum(1).double().view(N, G, C // G).sum(2)  # (N, G)
     s2 = torch.bmm(view.transpose(1, 2), view).diagonal(dim1=1, dim2=2).double().view(N, G, C // G).sum(2)
