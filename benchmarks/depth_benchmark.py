@@ -308,6 +308,9 @@ def do_profile(args) -> dict:
         tiny = sub({**common, "engine": engine, "width": 16, "height": 16, "profile": False}, args.base)
         out[engine + "_tiny_plane_ms"] = 1e3 * tiny["cpu_seconds"] / args.profile_planes
         print(f"profile {engine}: {out[engine]['cpu_seconds']:.1f} s CPU for {args.profile_planes} planes", flush=True)
+    if args.bf16:  # the new engine under bf16 autocast: where its time goes on a CPU with native bf16
+        out["new_bf16"] = sub({**common, "engine": "new", "precision": "bf16"}, args.base)
+        print(f"profile new bf16: {out['new_bf16']['cpu_seconds']:.1f} s CPU", flush=True)
     # Several reference views through one sweep (the same FLOPs per view; fewer, larger kernel calls).
     for refs in (1, 2):
         res = sub({**common, "engine": "new", "refs": refs, "profile": False}, args.base)
@@ -331,8 +334,11 @@ def do_compare(args) -> dict:
     partial = DATA / "compare_runs.json"
     for rep in range(args.reps):
         with paused(args.pause_pid_file):  # one A B pair per pause of the background work
-            for engine in ("base", "new"):
-                res = sub({**common, "engine": engine, "save": str(tmp / f"{engine}{rep}.npz")}, args.base)
+            for engine in ENGINES[: 3 if args.bf16 else 2]:
+                spec = {**common, "engine": "new" if engine == "new_bf16" else engine,
+                        "precision": "bf16" if engine == "new_bf16" else "fp32",
+                        "save": str(tmp / f"{engine}{rep}.npz")}
+                res = sub(spec, args.base)
                 res.update(engine=engine, rep=rep)
                 runs.append(res)
                 partial.write_text(json.dumps(runs, indent=1) + "\n")
@@ -344,15 +350,26 @@ def do_compare(args) -> dict:
 
     a, b = np.load(tmp / "base0.npz"), np.load(tmp / "new0.npz")
     rel = np.abs(a["depth"] - b["depth"]) / a["depth"]
-    quality = {e: depth_scores(z["depth"], z["gt"]).figures() for e, z in (("base", a), ("new", b))}
+    saved = {e: np.load(tmp / f"{e}0.npz") for e in ENGINES if (tmp / f"{e}0.npz").exists()}
+    quality = {e: depth_scores(z["depth"], z["gt"]).figures() for e, z in saved.items()}
     same = {"max_rel_depth": float(rel.max()), "median_rel_depth": float(np.median(rel)),
             "share_rel_below_1e-4": float((rel < 1e-4).mean()),
             "max_abs_confidence": float(np.abs(a["confidence"] - b["confidence"]).max()),
             "repeat_identical": bool(np.array_equal(np.load(tmp / "new0.npz")["depth"],
                                                     np.load(tmp / f"new{args.reps - 1}.npz")["depth"]))}
-    return {"machine": machine(), "threads": args.threads, "views": args.views, "D": args.compare_depth,
-            "runs": runs, "agreement": same, "quality": quality}
+    out = {"machine": machine(), "threads": args.threads, "views": args.views, "D": args.compare_depth,
+           "runs": runs, "agreement": same, "quality": quality}
+    if "new_bf16" in saved:  # bf16 against the fp32 maps of the same engine (the stated tolerance)
+        c = saved["new_bf16"]
+        rel16 = np.abs(c["depth"] - b["depth"]) / b["depth"]
+        out["agreement_bf16"] = {"median_rel_depth": float(np.median(rel16)),
+                                 "share_rel_below_1e-2": float((rel16 < 1e-2).mean()),
+                                 "max_abs_confidence": float(np.abs(c["confidence"] - b["confidence"]).max())}
+    return out
 
+
+ENGINES = ("base", "new", "new_bf16")
+"""The engines a side-by-side run times: the baseline, this checkout in fp32, and (``--bf16``) in bf16."""
 
 SCALE_SIZES = ((160, 128), (320, 256), (640, 512))
 SCALE_DEPTHS = (64, 128, 256, 512)
@@ -443,7 +460,7 @@ def render() -> str:
             lines.append(f"| {r['rep'] + 1} | {r['engine']} | {r['seconds']:.1f} | {r['cpu_seconds']:.1f} | "
                          f"{r['loadavg'][0]:.1f} | {r['peak_mib']:.0f} |")
         med = {}
-        for e in ("base", "new"):
+        for e in sorted({r["engine"] for r in runs}, key=ENGINES.index):
             med[e] = (statistics.median(r["cpu_seconds"] for r in runs if r["engine"] == e),
                       statistics.median(r["seconds"] for r in runs if r["engine"] == e))
         pairs = zip([r for r in runs if r["engine"] == "base"], [r for r in runs if r["engine"] == "new"], strict=True)
@@ -466,10 +483,26 @@ def render() -> str:
                   "models, depth within 1e-5 relative; on the shipped model here, all but a few pixels agree "
                   "within 1e-4, the others are pixels whose two best planes tie within float rounding (the "
                   "confidence differs by at most the figure above) and so pick the other plane.", ""]
+        if "new_bf16" in med:
+            a16 = cmp["agreement_bf16"]
+            bases = [r for r in runs if r["engine"] == "base"]
+            ratios16 = [a["cpu_seconds"] / b["cpu_seconds"]
+                        for a, b in zip(bases, [r for r in runs if r["engine"] == "new_bf16"], strict=True)]
+            lines += [f"**bf16 (what `precision=auto` picks on this CPU, which has native bf16): "
+                      f"{med['base'][0] / med['new_bf16'][0]:.2f}x in CPU time per view against the fp32 baseline** "
+                      f"(median {med['base'][0]:.1f} s -> {med['new_bf16'][0]:.1f} s; pairwise "
+                      f"{', '.join(f'{x:.2f}' for x in ratios16)}; "
+                      f"{med['new'][0] / med['new_bf16'][0]:.2f}x over the new engine in fp32). Against the fp32 "
+                      f"maps: median relative depth difference {a16['median_rel_depth']:.1e}, "
+                      f"{100 * a16['share_rel_below_1e-2']:.1f} % of pixels within 1 %, confidence within "
+                      f"{a16['max_abs_confidence']:.3f}; against the ground truth abs_rel "
+                      f"{q['new_bf16']['abs_rel']:.4f}, within 1 % {q['new_bf16']['within_1']:.4f} (fp32: "
+                      f"{q['new']['abs_rel']:.4f}, {q['new']['within_1']:.4f}).", ""]
     if prof:
         m = prof["machine"]
         pk = prof["peak"]
         n = prof["planes"]
+        b16 = "new_bf16" in prof
         lines += [f"## Profile: where a view's time goes (320x256, {prof['views'] - 1} sources, fp32, "
                   f"{prof['threads']} thread(s))", "",
                   f"Machine: {m['cpu']}, {m['cores']} cores, load average (1 min) {m['loadavg'][0]:.1f}. "
@@ -480,10 +513,12 @@ def render() -> str:
                   f"GFLOP/s (again at the end: {prof['peak_after']['matmul_gflops']:.0f} / "
                   f"{prof['peak_after']['conv_gflops']:.0f}); memory copy {pk.get('copy_gbs', 0):.1f} GB/s "
                   "(read + write).", "",
-                  "| stage | baseline ms | new ms | baseline GFLOP/s | new GFLOP/s |", "|---|---|---|---|---|"]
+                  "| stage | baseline ms | new ms | baseline GFLOP/s | new GFLOP/s |"
+                  + (" new bf16 ms |" if b16 else ""),
+                  "|---|---|---|---|---|" + ("---|" if b16 else "")]
         for name in PROFILE_SECTIONS:
             vals = []
-            for e in ("base", "new"):
+            for e in ("base", "new") + (("new_bf16",) if b16 else ()):
                 if name == "feature net (per view)":
                     vals.append(1e3 * prof[e]["feature_cpu_seconds"])
                 else:
@@ -493,12 +528,15 @@ def render() -> str:
                 fl = prof[e + "_flops"].get(name, 0) / 8  # counted over 8 planes
                 rate = fl / (v / 1e3) / 1e9 if v else 0.0
                 gf.append(f"{rate:.0f}" if rate >= 1 and name != "feature net (per view)" else "")
-            lines.append(f"| {name} | {vals[0]:.1f} | {vals[1]:.1f} | {gf[0]} | {gf[1]} |")
-        tot = {e: 1e3 * prof[e]["cpu_seconds"] / n for e in ("base", "new")}
+            lines.append(f"| {name} | {vals[0]:.1f} | {vals[1]:.1f} | {gf[0]} | {gf[1]} |"
+                         + (f" {vals[2]:.1f} |" if b16 else ""))
+        tot = {e: 1e3 * prof[e]["cpu_seconds"] / n for e in ("base", "new") + (("new_bf16",) if b16 else ())}
         named = {e: sum(1e3 * prof[e]["sections"].get(s, 0.0) / n for s in PROFILE_SECTIONS[1:]) for e in tot}
         lines.append(f"| outside the named stages (sweep loop, bookkeeping) | {tot['base'] - named['base']:.1f} | "
-                     f"{tot['new'] - named['new']:.1f} | | |")
-        lines.append(f"| **total per plane** | **{tot['base']:.1f}** | **{tot['new']:.1f}** | | |")
+                     f"{tot['new'] - named['new']:.1f} | | |"
+                     + (f" {tot['new_bf16'] - named['new_bf16']:.1f} |" if b16 else ""))
+        lines.append(f"| **total per plane** | **{tot['base']:.1f}** | **{tot['new']:.1f}** | | |"
+                     + (f" **{tot['new_bf16']:.1f}** |" if b16 else ""))
         rec = {}
         for e in ("base", "new"):
             t = sum(prof[e]["sections"].get(s, 0.0) for s in RECURRENT) / n
@@ -574,6 +612,8 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=2, help="A B repetitions of --compare")
     ap.add_argument("--compare-depth", type=int, default=192)
     ap.add_argument("--profile-planes", type=int, default=16)
+    ap.add_argument("--bf16", action="store_true",
+                    help="--compare and --profile also run the new engine in bf16 (for CPUs with native bf16)")
     ap.add_argument("--compiled", action="store_true", help="--profile also times InferenceOptions(compile=True)")
     ap.add_argument("--pause-pid-file", type=Path, default=None,
                     help="pause the process of this pid file (SIGSTOP/SIGCONT) during each A B pair and each mode")
