@@ -524,7 +524,7 @@ def render() -> str:
                 else:
                     vals.append(1e3 * prof[e]["sections"].get(name, 0.0) / n)
             gf = []
-            for e, v in zip(("base", "new"), vals, strict=True):
+            for e, v in zip(("base", "new"), vals[:2], strict=True):
                 fl = prof[e + "_flops"].get(name, 0) / 8  # counted over 8 planes
                 rate = fl / (v / 1e3) / 1e9 if v else 0.0
                 gf.append(f"{rate:.0f}" if rate >= 1 and name != "feature net (per view)" else "")
