@@ -90,10 +90,12 @@ class NR2Net(nn.Module):
             x = -cost_maps(ref_feat.float(), warped, self.view_weight)  # (B, C, P, H, W)
             del warped
             x0 = cell0.input_gates(x.permute(0, 2, 1, 3, 4).reshape(B * P, C, H, W))
-            x0 = x0.reshape(B, P, -1, H, W)
+            # unbind, not x0[:, p]: the backward of P slices would zero-fill and add P gradients of the
+            # whole block (measured: a sixth of a training step); unbind's is one stack
+            x0_planes = x0.reshape(B, P, -1, H, W).unbind(1)
             regs = []
             for p in range(P):
-                logit, states, h_last = self.regularizer.step(x0[:, p], states, block_state)
+                logit, states, h_last = self.regularizer.step(x0_planes[p], states, block_state)
                 if p % 2 == 0:
                     regs.append(h_last)
                 yield start + p, logit[:, 0]
