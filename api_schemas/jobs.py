@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 
 class JobStatus(StrEnum):
-    """Where a job is in its life. Transitions (``service.store.jobs.TRANSITIONS``)::
+    """Where a job is in its life. Transitions (``service.store.transitions.TRANSITIONS``)::
 
     uploading -> queued -> running -> succeeded | failed | canceled
     uploading -> canceled | failed (abandoned upload)

@@ -17,11 +17,6 @@ from mvs.check import check_shape, check_shapes
 from mvs.io.cams import Camera
 
 
-def projection_matrix(cam: Camera) -> np.ndarray:
-    """(4, 4) float64 ``pixel_P_world`` of a camera."""
-    return cam.projection()
-
-
 def relative_projection(src: Camera, ref: Camera) -> np.ndarray:
     """(4, 4) float64 ``src_P_ref = src_P_world @ inv(ref_P_world)``."""
     return src.projection() @ np.linalg.inv(ref.projection())

@@ -82,9 +82,5 @@ class DownloadError(ClientError):
     """A downloaded file does not match the checksum the server announced."""
 
 
-class UploadStateError(ClientError):
-    """The saved state of an interrupted upload cannot be read or used."""
-
-
 class LimitExceeded(ClientError):
     """The scene is larger than the server accepts (files, bytes or views); nothing was sent."""

@@ -25,7 +25,6 @@ from nr2_client.client import sha256_of
 
 _GT_DEPTH_NAME = re.compile(r"^\d{8}\.pfm$")
 _ARCHIVE_JUNK = re.compile(r"(^|/)(__MACOSX/.*|\.DS_Store|Thumbs\.db|desktop\.ini|\._[^/]*)$")
-ARCHIVE_SUFFIXES = (".zip", ".tar", ".tar.gz", ".tgz", ".tar.bz2", ".tbz2", ".tar.xz", ".txz")
 
 
 @dataclass(frozen=True)

@@ -164,13 +164,6 @@ class ObjectStorage:
         os.replace(tmp, path)
         return size, digest.hexdigest()
 
-    def copy_to(self, key: str, out: BinaryIO) -> None:
-        try:
-            for chunk in obstore.get(self.store, key).stream(min_chunk_size=CHUNK):
-                out.write(chunk)
-        except ERRORS as exc:
-            raise self._fail(key, exc) from exc
-
     def size(self, key: str) -> int:
         try:
             return int(obstore.head(self.store, key)["size"])

@@ -5,7 +5,7 @@ its configuration from the ``NR2_*`` settings on first use, not at import. The w
 (database, storage, engine) is built lazily in each worker process, after the prefork, so neither
 a database connection nor CUDA crosses a fork.
 
-Configuration (see SERVICE_NOTES): late acknowledgement and reject-on-worker-lost, so a job whose
+Configuration (docs/SERVICE.md, "How jobs run"): late acknowledgement and reject-on-worker-lost, so a job whose
 worker process died is delivered again (the claim resumes it, counting attempts); prefetch 1;
 Redis visibility timeout above the longest job; JSON only; no result backend (the job store is
 the truth).

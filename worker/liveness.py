@@ -10,8 +10,8 @@ the jobs of dead workers even when no API process runs.
 
 Recovery path of a job whose whole worker was killed (``kill -9``): its job heartbeat stops; the
 next reconcile pass of any API process or any other worker after ``stale_after_seconds`` re-queues
-it; a worker claims it and restores the views already stored. With the defaults (heartbeat 15 s,
-stale after 120 s, reconcile every 60 s) that is 120 to 180 s after the kill. The killed worker's
+it; a worker claims it and restores the views already stored. With the defaults (job heartbeat
+10 s, stale after 45 s, reconcile every 15 s) that is 45 to 60 s after the kill. The killed worker's
 unacknowledged Celery message is redelivered by Redis after ``visibility_timeout_seconds``; by then
 the job is finished and the redelivered message is dropped by the claim.
 """

@@ -14,7 +14,7 @@ from sqlalchemy import text
 from api_schemas.jobs import JobStage, JobStatus
 from service.errors import Conflict, IdempotencyMismatch, InvalidUpload, NotFound, PayloadTooLarge, Unauthorized
 from service.store.db import Database
-from service.store.jobstore import ArtifactEntry, ClaimOutcome, FileEntry, JobStore, LostClaim
+from service.store.jobstore import ArtifactEntry, ClaimOutcome, FileEntry, IllegalTransition, JobStore, LostClaim
 from service.store.keystore import KeyStore
 from service.store.tables import Base
 
@@ -306,3 +306,16 @@ def test_api_keys_are_stored_hashed(db: Database, clock: Clock) -> None:
     assert keys.any_exist()  # revoking the last key does not open the service
     with pytest.raises(NotFound):
         keys.revoke("nope")
+
+
+def test_an_illegal_transition_raises_a_typed_error_naming_the_job_and_both_states(store: JobStore) -> None:
+    new_job(store)
+    with pytest.raises(IllegalTransition, match="job j1: illegal transition uploading -> succeeded") as caught:
+        with store.db.write() as session:
+            store._move(store._lock(session, "j1"), JobStatus.succeeded, store.clock())
+    assert (caught.value.job_id, caught.value.current, caught.value.target) == (
+        "j1",
+        JobStatus.uploading,
+        JobStatus.succeeded,
+    )
+    assert store.get("j1").status == JobStatus.uploading  # the transaction was rolled back
