@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
-from service.queues import CeleryQueue, InProcessQueue, JobQueue
+from service.errors import ServiceConfigError
+from service.queues import CeleryQueue, JobQueue, celery_app
 from service.settings import QueueKind, Settings
 from service.storage import ObjectStorage
 from service.store.db import Database
@@ -13,8 +14,9 @@ from service.store.jobstore import JobStore
 from service.store.keystore import KeyStore
 from service.upload_slots import UploadSlots
 
-if TYPE_CHECKING:
-    from worker.engine import Engine
+QueueFactory = Callable[[Settings, JobStore, ObjectStorage], JobQueue]
+"""Builds a queue on the process's store and storage: ``worker.inprocess.inprocess_executor``, the
+in-process executor, which ``nr2 serve`` hands to the API (this package does not import ``worker``)."""
 
 
 @dataclass
@@ -38,21 +40,29 @@ class Services:
         self.db.dispose()
 
 
-def build_services(settings: Settings, queue: JobQueue | None = None, engine: Engine | None = None) -> Services:
+def connect(settings: Settings) -> tuple[Database, JobStore, ObjectStorage]:
+    """The database the settings name (migrated when ``auto_migrate``), its job store and the object
+    storage: what the API and every worker process open."""
+    db = Database(settings.resolved_database_url)
+    if settings.auto_migrate:
+        db.migrate()
+    return db, JobStore(db), ObjectStorage.from_settings(settings)
+
+
+def build_services(settings: Settings, queue: JobQueue | None = None, executor: QueueFactory | None = None) -> Services:
     """Connect everything ``settings`` names; the queue defaults to the kind the settings choose.
 
     Args:
         settings: the settings.
-        queue: a queue to use instead (tests pass a ``FakeQueue``).
-        engine: the engine of the in-process executor (default: the checkpoint of the settings).
+        queue: a queue to use instead (tests pass a fake one).
+        executor: builds the in-process executor when the settings choose ``inprocess``.
+
+    Raises:
+        ServiceConfigError: ``inprocess`` chosen and no ``executor`` given.
     """
-    db = Database(settings.resolved_database_url)
-    if settings.auto_migrate:
-        db.migrate()
-    store = JobStore(db)
-    storage = ObjectStorage.from_settings(settings)
+    db, store, storage = connect(settings)
     if queue is None:
-        queue = make_queue(settings, store, storage, engine)
+        queue = make_queue(settings, store, storage, executor)
     return Services(
         settings=settings,
         db=db,
@@ -64,24 +74,20 @@ def build_services(settings: Settings, queue: JobQueue | None = None, engine: En
     )
 
 
-def make_queue(settings: Settings, store: JobStore, storage: ObjectStorage, engine: Engine | None) -> JobQueue:
-    """The queue the settings choose."""
+def make_queue(
+    settings: Settings, store: JobStore, storage: ObjectStorage, executor: QueueFactory | None = None
+) -> JobQueue:
+    """The queue the settings choose.
+
+    Raises:
+        ServiceConfigError: ``inprocess`` chosen and no ``executor`` given.
+    """
     if settings.queue == QueueKind.celery:
-        from worker.celery_app import make_celery
-
-        return CeleryQueue(make_celery(settings), settings.celery_queue, settings.broker_url)
-    from worker.engine import Engine, threads_per_job
-    from worker.pipeline import WorkerContext, make_runner
-
-    context = WorkerContext(
-        settings=settings,
-        store=store,
-        storage=storage,
-        engine=engine
-        or Engine(
-            settings.checkpoint,
-            settings.device,
-            threads=threads_per_job(settings.torch_threads, settings.inprocess_workers),
-        ),
-    )
-    return InProcessQueue(make_runner(lambda: context), workers=settings.inprocess_workers)
+        return CeleryQueue(celery_app(settings), settings.celery_queue, settings.broker_url)
+    if executor is None:
+        raise ServiceConfigError(
+            "NR2_QUEUE=inprocess runs jobs inside the API process, and this API was built without the "
+            "worker's in-process executor (worker.inprocess.inprocess_executor; nr2 serve passes it). "
+            "Set NR2_QUEUE=celery to send jobs to Celery workers instead."
+        )
+    return executor(settings, store, storage)

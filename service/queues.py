@@ -1,8 +1,10 @@
-"""One queue interface, three implementations.
+"""The queue interface the API sends committed jobs to, and its Celery implementation.
 
 - :class:`CeleryQueue`: Celery over Redis, for workers on any number of machines.
-- :class:`InProcessQueue`: a thread pool inside the API process, the embedded default (no broker).
-- :class:`FakeQueue`: records job ids; integration tests run them when they choose.
+- ``worker.inprocess.InProcessQueue``: a thread pool inside the API process, the embedded default
+  (no broker). It runs the worker's pipeline, so it is the worker's: the caller that builds the API
+  (``nr2 serve``) hands it over as a :data:`QueueFactory` (this package never imports ``worker``).
+- Tests use a fake that records job ids (``tests/service/svc_helpers.py``).
 
 A queue carries job ids only. The job store is the truth: a lost or duplicated message is
 harmless, because the worker's claim (``JobStore.claim``) decides whether a delivery runs.
@@ -11,15 +13,12 @@ harmless, because the worker's claim (``JobStore.claim``) decides whether a deli
 from __future__ import annotations
 
 import logging
-import threading
 import time
-from collections import deque
-from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
-from typing import TYPE_CHECKING, Protocol
+from collections.abc import Callable, Iterator, Mapping
+from typing import TYPE_CHECKING, Any, Protocol
 
 from service.errors import Unavailable
-from service.settings import redacted_url
+from service.settings import Settings, get_settings, redacted_url
 
 if TYPE_CHECKING:
     from celery import Celery
@@ -28,14 +27,14 @@ log = logging.getLogger(__name__)
 
 TASK_NAME = "nr2.run_job"
 
-Runner = Callable[[str, threading.Event], object]
-"""Runs one job by id; the event is set when the process is shutting down."""
-
 
 class JobQueue(Protocol):
     """Where committed jobs go."""
 
     kind: str
+    starts_empty: bool
+    """True when the queue lives in this process only (lost on restart): the API then hands it every
+    queued job at start."""
 
     def enqueue(self, job_id: str, delay_seconds: float = 0.0) -> None:
         """Hand a job to the workers (at least once).
@@ -63,127 +62,75 @@ def workers_key(queue_name: str) -> str:
     return f"nr2:workers:{queue_name}"
 
 
-class FakeQueue:
-    """A queue for tests: ``enqueue`` records, :meth:`run_next` / :meth:`drain` run jobs on demand."""
-
-    kind = "fake"
-
-    def __init__(self) -> None:
-        self.pending: deque[str] = deque()
-        self.enqueued: list[str] = []
-        self.broken = False
-        self.stop = threading.Event()
-        self.worker_seen: float | None = 0.0
-        """What :meth:`worker_seen_seconds_ago` answers (tests set it)."""
-
-    def enqueue(self, job_id: str, delay_seconds: float = 0.0) -> None:
-        if self.broken:
-            raise Unavailable("the fake queue is broken (test setting)")
-        self.pending.append(job_id)
-        self.enqueued.append(job_id)
-
-    def length(self) -> int | None:
-        return len(self.pending)
-
-    def ping(self) -> None:
-        if self.broken:
-            raise Unavailable("the fake queue is broken (test setting)")
-
-    def worker_seen_seconds_ago(self) -> float | None:
-        return self.worker_seen
-
-    def close(self) -> None:
-        self.stop.set()
-
-    def run_next(self, runner: Runner) -> object:
-        """Run the oldest pending job; returns the runner's result."""
-        return runner(self.pending.popleft(), self.stop)
-
-    def drain(self, runner: Runner) -> list[object]:
-        """Run pending jobs (including ones enqueued while running) until none are left."""
-        results = []
-        while self.pending:
-            results.append(self.run_next(runner))
-        return results
+def celery_config(settings: Settings) -> dict[str, Any]:
+    """Celery settings for the nr2 worker."""
+    config: dict[str, Any] = {
+        "broker_url": settings.broker_url,
+        "broker_connection_retry_on_startup": True,
+        "broker_transport_options": {"visibility_timeout": settings.visibility_timeout_seconds},
+        "task_serializer": "json",
+        "accept_content": ["json"],
+        "result_serializer": "json",
+        "result_accept_content": ["json"],
+        "result_backend": None,
+        "task_ignore_result": True,
+        "task_acks_late": True,
+        "task_reject_on_worker_lost": True,
+        "task_default_queue": settings.celery_queue,
+        "task_routes": {TASK_NAME: {"queue": settings.celery_queue}},
+        "worker_prefetch_multiplier": 1,
+        "worker_concurrency": 1,
+        "worker_hijack_root_logger": False,
+        "worker_send_task_events": False,
+        "enable_utc": True,
+    }
+    if settings.worker_max_tasks_per_child is not None:
+        config["worker_max_tasks_per_child"] = settings.worker_max_tasks_per_child
+    if settings.worker_max_memory_per_child_kib is not None:
+        config["worker_max_memory_per_child"] = settings.worker_max_memory_per_child_kib
+    return config
 
 
-class InProcessQueue:
-    """Runs jobs on ``workers`` threads of this process (one job per worker: one model in memory
-    each). Delayed jobs wait on timers. Closing sets the stop event: a running job stops after its
-    current view and goes back to ``queued``, so the next start resumes it."""
+class _LazyConfig(Mapping[str, Any]):
+    """Celery configuration computed from the settings the first time Celery reads it."""
 
-    kind = "inprocess"
+    def __init__(self, settings: Callable[[], Settings]) -> None:
+        self._settings = settings
+        self._values: dict[str, Any] | None = None
 
-    def __init__(self, runner: Runner, workers: int = 1) -> None:
-        self.runner = runner
-        self.stop = threading.Event()
-        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="nr2-job")
-        self._lock = threading.Lock()
-        self._waiting = 0
-        self._timers: set[threading.Timer] = set()
-        self._futures: set[Future[object]] = set()
+    def _load(self) -> dict[str, Any]:
+        if self._values is None:
+            self._values = celery_config(self._settings())
+        return self._values
 
-    def _run(self, job_id: str) -> object:
-        with self._lock:
-            self._waiting -= 1
-        if self.stop.is_set():
-            return None
-        try:
-            return self.runner(job_id, self.stop)
-        except Exception:  # the runner turns job errors into failed jobs; this is a bug guard
-            log.exception("in-process job runner crashed", extra={"job_id": job_id})
-            return None
+    def __getitem__(self, key: str) -> Any:
+        return self._load()[key]
 
-    def _submit(self, job_id: str) -> None:
-        with self._lock:
-            if self.stop.is_set():
-                return
-            self._waiting += 1
-            future = self._pool.submit(self._run, job_id)
-            self._futures.add(future)
-        future.add_done_callback(self._futures.discard)
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._load())
 
-    def enqueue(self, job_id: str, delay_seconds: float = 0.0) -> None:
-        if self.stop.is_set():
-            raise Unavailable("the in-process executor is shutting down")
-        if delay_seconds <= 0:
-            self._submit(job_id)
-            return
-        timer = threading.Timer(delay_seconds, lambda: (self._timers.discard(timer), self._submit(job_id)))
-        timer.daemon = True
-        with self._lock:
-            self._timers.add(timer)
-        timer.start()
+    def __len__(self) -> int:
+        return len(self._load())
 
-    def length(self) -> int | None:
-        with self._lock:
-            return self._waiting + len(self._timers)
 
-    def ping(self) -> None:
-        if self.stop.is_set():
-            raise Unavailable("the in-process executor is shutting down")
+def celery_app(settings: Settings | None = None) -> Celery:
+    """A Celery app configured for nr2, without tasks (the worker adds ``nr2.run_job``); ``settings``
+    None reads them on first use."""
+    from celery import Celery
 
-    def worker_seen_seconds_ago(self) -> float | None:
-        return 0.0
+    def source() -> Settings:
+        return settings if settings is not None else get_settings()
 
-    def idle(self) -> bool:
-        """True when no job runs or waits (for tests and graceful shutdown)."""
-        with self._lock:
-            return not self._futures and not self._timers
-
-    def close(self, wait: bool = True) -> None:
-        self.stop.set()
-        with self._lock:
-            for timer in self._timers:
-                timer.cancel()
-            self._timers.clear()
-        self._pool.shutdown(wait=wait, cancel_futures=True)
+    app = Celery("nr2", set_as_current=False)
+    app.config_from_object(_LazyConfig(source))
+    return app
 
 
 class CeleryQueue:
     """Sends ``nr2.run_job(job_id)`` to the Celery queue; reads its length from Redis."""
 
     kind = "celery"
+    starts_empty = False
 
     def __init__(self, app: Celery, queue_name: str, broker_url: str) -> None:
         self.app = app

@@ -15,7 +15,6 @@ import os
 from collections.abc import AsyncIterator
 from datetime import timedelta
 from pathlib import Path
-from typing import BinaryIO
 from urllib.parse import urlparse
 
 import obstore

@@ -58,9 +58,11 @@ class WorkerLiveness(threading.Thread):
     def reconcile(self) -> None:
         from service.context import build_services
         from service.reconcile import reconcile
+        from service.settings import QueueKind
 
         if self._services is None:
-            self._services = build_services(self.settings)
+            # A Celery worker hands the jobs it recovers to Celery, whatever NR2_QUEUE says.
+            self._services = build_services(self.settings.model_copy(update={"queue": QueueKind.celery}))
         reconcile(self._services)
 
     def run(self) -> None:

@@ -449,7 +449,7 @@ def _view_of(name: str) -> int | None:
 
 
 def make_runner(ctx_factory: Callable[[], WorkerContext]) -> Callable[[str, threading.Event], object]:
-    """A queue runner (``service.queues.Runner``) over a lazily built worker context."""
+    """A queue runner (``worker.inprocess.Runner``) over a lazily built worker context."""
 
     def runner(job_id: str, stop: threading.Event) -> object:
         return run_job(job_id, ctx_factory(), stop)

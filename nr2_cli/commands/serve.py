@@ -85,7 +85,13 @@ def serve_cmd(
             "a key exists (nr2 keys create NAME)"
         )
     info(f"nr2 API on http://{settings.host}:{settings.port} (queue {settings.queue})")
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_config=None, access_log=True)
+    executor = None
+    if settings.queue == QueueKind.inprocess:
+        from worker.inprocess import inprocess_executor
+
+        executor = inprocess_executor
+    app = create_app(settings, executor=executor)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_config=None, access_log=True)
 
 
 def worker_cmd(

@@ -16,9 +16,8 @@ from service.api.docs_ui import install_docs
 from service.api.middleware import BodyLimitMiddleware, JobContextMiddleware, MetricsMiddleware
 from service.api.problems import INTERNAL_ERROR, install_problem_handlers
 from service.api.routes import events, inspect, jobs, results, system
-from service.context import Services, build_services
+from service.context import QueueFactory, Services, build_services
 from service.metrics import ServiceMetrics
-from service.queues import InProcessQueue
 from service.reconcile import Maintenance, reconcile
 from service.settings import Settings, get_settings
 
@@ -35,22 +34,29 @@ Authentication: an API key in `X-API-Key` (or `Authorization: Bearer`), once any
 """
 
 
-def create_app(settings: Settings | None = None, services: Services | None = None, maintenance: bool = True) -> FastAPI:
+def create_app(
+    settings: Settings | None = None,
+    services: Services | None = None,
+    maintenance: bool = True,
+    executor: QueueFactory | None = None,
+) -> FastAPI:
     """The API.
 
     Args:
         settings: the settings (default: :func:`service.settings.get_settings`, read at start-up).
         services: ready-made services (tests); the app then does not close them.
         maintenance: run the reconcile-and-cleanup thread.
+        executor: the in-process executor, for ``NR2_QUEUE=inprocess``
+            (``worker.inprocess.inprocess_executor``; ``nr2 serve`` passes it).
     """
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         own = services is None
-        active = services or build_services(settings or get_settings())
+        active = services or build_services(settings or get_settings(), executor=executor)
         app.state.services = active
         runner = None
-        if isinstance(active.queue, InProcessQueue):
+        if active.queue.starts_empty:
             # The in-process queue starts empty: give it every queued job (and resume stalled ones).
             reconcile(active, all_queued=True)
         if maintenance:

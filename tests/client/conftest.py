@@ -22,11 +22,12 @@ import uvicorn
 
 from service.api.app import create_app
 from service.context import Services
-from service.queues import FakeQueue
 from worker.pipeline import WorkerContext, run_job
 
 SERVICE_TESTS = Path(__file__).resolve().parents[1] / "service"
 sys.path.insert(0, str(SERVICE_TESTS))
+from svc_helpers import FakeQueue  # noqa: E402 - the service tests' folder is on the path from here
+
 _spec = importlib.util.spec_from_file_location("service_test_fixtures", SERVICE_TESTS / "conftest.py")
 assert _spec is not None and _spec.loader is not None
 _service_fixtures = importlib.util.module_from_spec(_spec)

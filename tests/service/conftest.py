@@ -14,6 +14,7 @@ import torch
 from fastapi.testclient import TestClient
 from svc_helpers import (
     LOCAL_CLIENT,
+    FakeQueue,
     make_settings,
     pg_schema_url,
     scene_dir,
@@ -24,7 +25,6 @@ from svc_helpers import (
 from mvs.pipeline import reconstruct
 from service.api.app import create_app
 from service.context import Services, build_services
-from service.queues import FakeQueue
 from service.settings import Settings
 from worker.engine import Engine
 from worker.pipeline import WorkerContext, run_job

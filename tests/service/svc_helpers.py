@@ -6,16 +6,20 @@ import io
 import json
 import os
 import tarfile
+import threading
 import time
 import uuid
 import zipfile
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 
 from fastapi.testclient import TestClient
 from scene_factory import write_scene
 
+from service.errors import Unavailable
 from service.settings import Settings
+from worker.inprocess import Runner
 
 LOCAL_CLIENT = ("127.0.0.1", 50000)
 """A client address on this machine (the TestClient default, "testclient", counts as remote)."""
@@ -120,3 +124,48 @@ def wait_until(condition: Callable[[], bool], timeout: float = WAIT_BUDGET, inte
             return
         time.sleep(interval)
     raise AssertionError(f"condition not met within {timeout} s")
+
+
+class FakeQueue:
+    """A queue for tests: ``enqueue`` records, :meth:`run_next` / :meth:`drain` run jobs on demand."""
+
+    kind = "fake"
+    starts_empty = False
+
+    def __init__(self) -> None:
+        self.pending: deque[str] = deque()
+        self.enqueued: list[str] = []
+        self.broken = False
+        self.stop = threading.Event()
+        self.worker_seen: float | None = 0.0
+        """What :meth:`worker_seen_seconds_ago` answers (tests set it)."""
+
+    def enqueue(self, job_id: str, delay_seconds: float = 0.0) -> None:
+        if self.broken:
+            raise Unavailable("the fake queue is broken (test setting)")
+        self.pending.append(job_id)
+        self.enqueued.append(job_id)
+
+    def length(self) -> int | None:
+        return len(self.pending)
+
+    def ping(self) -> None:
+        if self.broken:
+            raise Unavailable("the fake queue is broken (test setting)")
+
+    def worker_seen_seconds_ago(self) -> float | None:
+        return self.worker_seen
+
+    def close(self) -> None:
+        self.stop.set()
+
+    def run_next(self, runner: Runner) -> object:
+        """Run the oldest pending job; returns the runner's result."""
+        return runner(self.pending.popleft(), self.stop)
+
+    def drain(self, runner: Runner) -> list[object]:
+        """Run pending jobs (including ones enqueued while running) until none are left."""
+        results = []
+        while self.pending:
+            results.append(self.run_next(runner))
+        return results

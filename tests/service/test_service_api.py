@@ -16,6 +16,7 @@ from fastapi.testclient import TestClient
 from PIL import Image
 from svc_helpers import (
     LOCAL_CLIENT,
+    FakeQueue,
     make_settings,
     scene_dir,
     scene_files,
@@ -31,7 +32,7 @@ from api_schemas.problems import PROBLEM_MEDIA_TYPE
 from mvs.pipeline import reconstruct
 from service.api.app import create_app
 from service.context import build_services
-from service.queues import CeleryQueue, FakeQueue
+from service.queues import CeleryQueue
 from service.store.db import Database
 from worker.celery_app import make_celery
 from worker.pipeline import WorkerContext, run_job

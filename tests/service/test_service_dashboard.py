@@ -168,8 +168,6 @@ def test_decimate_names_a_bad_cloud() -> None:
         decimate_cloud(b"not a ply", 10, "the fused cloud of job x")
 
 
-
-
 def _js_regexes(source: str, name: str) -> list[tuple[str, str, str]]:
     """(pattern, flags, rest of the entry) of each ``[/.../flags, ...]`` entry of ``const NAME = [...]``."""
     block = source.split(f"{name} = [", 1)[1].split("\n];", 1)[0]

@@ -12,11 +12,10 @@ from pathlib import Path
 
 import pytest
 import uvicorn
-from svc_helpers import make_settings
+from svc_helpers import FakeQueue, make_settings
 
 from service.api.app import create_app
 from service.context import build_services
-from service.queues import FakeQueue
 
 BUDGET = 60.0
 """Seconds a test waits for an answer (the server answers after 1 s; the budget is for a loaded machine)."""

@@ -6,12 +6,22 @@ from __future__ import annotations
 from pathlib import Path
 
 from fastapi.testclient import TestClient
-from svc_helpers import LOCAL_CLIENT, WAIT_BUDGET, make_settings, scene_dir, scene_files, upload, wait_until, zip_bytes
+from svc_helpers import (
+    LOCAL_CLIENT,
+    WAIT_BUDGET,
+    FakeQueue,
+    make_settings,
+    scene_dir,
+    scene_files,
+    upload,
+    wait_until,
+    zip_bytes,
+)
 
 from service.api.app import create_app
 from service.context import build_services
-from service.queues import FakeQueue, InProcessQueue
 from service.reconcile import reconcile
+from worker.inprocess import InProcessQueue, inprocess_executor
 
 PARAMS = {"num_depth": 16, "max_dim": 64}
 
@@ -19,7 +29,9 @@ PARAMS = {"num_depth": 16, "max_dim": 64}
 def test_in_process_executor_runs_jobs(tmp_path: Path, tiny_checkpoint: Path) -> None:
     settings = make_settings(tmp_path, checkpoint=tiny_checkpoint)
     archive = zip_bytes(scene_files(scene_dir(tmp_path / "scene")))
-    with TestClient(create_app(settings, maintenance=False), client=LOCAL_CLIENT) as client:
+    with TestClient(
+        create_app(settings, maintenance=False, executor=inprocess_executor), client=LOCAL_CLIENT
+    ) as client:
         services = client.app.state.services
         assert isinstance(services.queue, InProcessQueue)
         assert client.get("/options").json()["queue"] == "inprocess"
@@ -52,7 +64,9 @@ def test_restart_resumes_queued_and_stalled_jobs(tmp_path: Path, tiny_checkpoint
         queued, running = (upload(client, archive, PARAMS).json()["id"] for _ in range(2))
     first.store.claim(running, "dead-host:1", max_attempts=3, stale_after_seconds=1)
     first.close()
-    with TestClient(create_app(settings, maintenance=False), client=LOCAL_CLIENT) as client:
+    with TestClient(
+        create_app(settings, maintenance=False, executor=inprocess_executor), client=LOCAL_CLIENT
+    ) as client:
 
         def finished() -> bool:
             states = [client.get(f"/jobs/{i}").json()["status"] for i in (queued, running)]

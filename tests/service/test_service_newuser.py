@@ -48,8 +48,9 @@ def test_metrics_count_the_callers_jobs_only(services: Services, scene_zip: byte
 def test_the_first_key_can_adopt_the_jobs_made_without_one(env: dict[str, str], tmp_path: Path) -> None:  # noqa: F811
     from service.context import build_services
     from service.settings import get_settings
+    from worker.inprocess import inprocess_executor
 
-    services = build_services(get_settings())
+    services = build_services(get_settings(), executor=inprocess_executor)
     try:
         with TestClient(create_app(services=services, maintenance=False), client=LOCAL_CLIENT) as client:
             local = client.post("/jobs", json={}).json()["id"]

@@ -7,11 +7,11 @@ import time
 
 import pytest
 from fastapi.testclient import TestClient
-from svc_helpers import upload
+from svc_helpers import FakeQueue, upload
 from svc_stack import REDIS_URL, redis_available, unique_queue
 
 from service.context import Services
-from service.queues import CeleryQueue, FakeQueue, workers_key
+from service.queues import CeleryQueue, workers_key
 from service.settings import Settings
 
 

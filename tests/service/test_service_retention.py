@@ -8,12 +8,11 @@ import time
 from datetime import UTC, datetime, timedelta
 
 from fastapi.testclient import TestClient
-from svc_helpers import LOCAL_CLIENT, WAIT_BUDGET, make_settings, upload, wait_until
+from svc_helpers import LOCAL_CLIENT, WAIT_BUDGET, FakeQueue, make_settings, upload, wait_until
 
 from api_schemas.jobs import JobStatus
 from service.api.app import create_app
 from service.context import Services, build_services
-from service.queues import FakeQueue
 from service.reconcile import cleanup, reconcile
 from worker.pipeline import WorkerContext, run_job
 

@@ -21,6 +21,7 @@ from api_schemas.jobs import JobStatus
 from mvs.synth import generate_scene
 from service.api.app import create_app
 from service.store.jobstore import ClaimOutcome
+from worker.inprocess import inprocess_executor
 from worker.pipeline import run_job
 
 pytest.importorskip("pycolmap")
@@ -56,7 +57,9 @@ def _finish(client: TestClient, job_id: str, timeout: float) -> tuple[dict, list
 
 def test_photos_only_job_runs_sfm_then_depth_and_fusion(tmp_path: Path, tiny_checkpoint: Path, photos_zip) -> None:
     settings = make_settings(tmp_path, checkpoint=tiny_checkpoint)
-    with TestClient(create_app(settings, maintenance=False), client=LOCAL_CLIENT) as client:
+    with TestClient(
+        create_app(settings, maintenance=False, executor=inprocess_executor), client=LOCAL_CLIENT
+    ) as client:
         created = upload(client, photos_zip, PARAMS)
         assert created.status_code == 202, created.text
         assert created.json()["input"]["views"] == VIEWS
@@ -99,7 +102,9 @@ def test_unregistrable_photos_fail_with_the_reason(tmp_path: Path, tiny_checkpoi
         Image.fromarray(rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)).save(buffer, format="PNG")
         files[f"images/noise_{k}.png"] = buffer.getvalue()
     settings = make_settings(tmp_path, checkpoint=tiny_checkpoint)
-    with TestClient(create_app(settings, maintenance=False), client=LOCAL_CLIENT) as client:
+    with TestClient(
+        create_app(settings, maintenance=False, executor=inprocess_executor), client=LOCAL_CLIENT
+    ) as client:
         created = upload(client, zip_bytes(files), PARAMS)
         assert created.status_code == 202, created.text
         job, stages = _finish(client, created.json()["id"], timeout=120)

@@ -149,7 +149,8 @@ def test_urls_are_shown_without_their_password(url: str, shown: str) -> None:
 
 
 def test_celery_is_configured_for_long_jobs(tmp_path) -> None:
-    from worker.celery_app import celery_config, make_celery
+    from service.queues import celery_config
+    from worker.celery_app import make_celery
 
     settings = Settings(data_dir=tmp_path, visibility_timeout_seconds=7200, worker_max_tasks_per_child=5)
     config = celery_config(settings)

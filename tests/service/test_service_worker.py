@@ -10,11 +10,10 @@ from pathlib import Path
 
 import pytest
 import torch
-from svc_helpers import upload
+from svc_helpers import FakeQueue, upload
 
 from api_schemas.jobs import JobParams, JobStatus
 from service.context import Services
-from service.queues import FakeQueue
 from service.store.jobstore import ClaimOutcome
 from worker.engine import Engine, to_reconstruct_params
 from worker.pipeline import WorkerContext, run_job
