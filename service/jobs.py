@@ -224,7 +224,7 @@ async def create_job_from_form(
 async def _create_job_from_form(
     services: Services, owner: str, content_type: str, body: AsyncIterator[bytes], key: str | None
 ) -> tuple[Job, bool]:
-    staging = _incoming(services, f"form-{uuid.uuid4().hex}")
+    staging = await to_thread.run_sync(_incoming, services, f"form-{uuid.uuid4().hex}")
     try:
         form = await receive_form(
             content_type, body, staging / "archive", max_archive_bytes=services.settings.max_upload_bytes
@@ -394,7 +394,7 @@ async def _put_file(
     services: Services, owner: str, job_id: str, clean: str, body: AsyncIterator[bytes], expected_sha256: str | None
 ) -> tuple[UploadedFile, bool]:
     settings = services.settings
-    staging = _incoming(services, f"file-{uuid.uuid4().hex}")
+    staging = await to_thread.run_sync(_incoming, services, f"file-{uuid.uuid4().hex}")
     try:
         size, digest = await receive_file(body, staging / "body", clean, settings.max_file_bytes)
         if expected_sha256 is not None and digest != expected_sha256.lower():

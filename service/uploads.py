@@ -18,11 +18,12 @@ import stat
 import tarfile
 import zipfile
 import zlib
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
+import anyio
 from python_multipart.exceptions import FormParserError
 from python_multipart.multipart import MultipartParser, parse_options_header
 
@@ -364,6 +365,116 @@ class ReceivedForm:
     filename: str | None = None
 
 
+class _FormState:
+    """What the multipart parser's callbacks have seen: the current part's headers and field, the
+    ``params`` text, and the scene bytes parsed but not written yet.
+
+    The callbacks are synchronous (the parser calls them inside ``write``); the file writes are not:
+    :meth:`flush`, awaited after each chunk, writes what they collected.
+    """
+
+    def __init__(self, form: ReceivedForm, archive_path: Path, max_archive_bytes: int) -> None:
+        self.form = form
+        self.archive_path = archive_path
+        self.max_archive_bytes = max_archive_bytes
+        self.headers: dict[bytes, bytes] = {}
+        self.field: str | None = None
+        self.header_name = b""
+        self.header_value = b""
+        self.params = bytearray()
+        self.digest = hashlib.sha256()
+        self.pending: list[bytes] = []
+        self.archive_ended = False
+        self._opened = False
+        self._out: anyio.AsyncFile[bytes] | None = None
+
+    def callbacks(self) -> dict[str, Callable[..., None]]:
+        return {
+            "on_header_field": self.on_header_field,
+            "on_header_value": self.on_header_value,
+            "on_header_end": self.on_header_end,
+            "on_headers_finished": self.on_headers_finished,
+            "on_part_data": self.on_part_data,
+            "on_part_end": self.on_part_end,
+        }
+
+    def on_header_field(self, data: bytes, start: int, end: int) -> None:
+        self.header_name += data[start:end]
+
+    def on_header_value(self, data: bytes, start: int, end: int) -> None:
+        self.header_value += data[start:end]
+
+    def on_header_end(self) -> None:
+        self.headers[self.header_name.lower()] = self.header_value
+        self.header_name, self.header_value = b"", b""
+
+    def on_headers_finished(self) -> None:
+        _, disposition = parse_options_header(self.headers.get(b"content-disposition", b""))
+        name = disposition.get(b"name", b"").decode("utf-8", "replace")
+        if name == "params":
+            if self.form.params is not None:
+                raise InvalidRequest("the form field 'params' appears twice")
+        elif name == "scene":
+            if self.form.archive is not None:
+                raise InvalidRequest("the form field 'scene' appears twice; send one archive per job")
+            self.form.archive = self.archive_path
+            self.form.filename = disposition.get(b"filename", b"").decode("utf-8", "replace") or None
+        else:
+            raise InvalidRequest(
+                f"unexpected form field {name!r}: a job takes 'scene' (the archive) and 'params' (JSON)"
+            )
+        self.field = name
+
+    def on_part_data(self, data: bytes, start: int, end: int) -> None:
+        chunk = data[start:end]
+        if self.field == "params":
+            self.params.extend(chunk)
+            if len(self.params) > MAX_PARAMS_BYTES:
+                raise InvalidRequest(f"the 'params' field is longer than {MAX_PARAMS_BYTES} bytes")
+            return
+        self.form.archive_size += len(chunk)
+        if self.form.archive_size > self.max_archive_bytes:
+            raise PayloadTooLarge(
+                f"the scene archive is larger than {self.max_archive_bytes} bytes, the limit per job; "
+                "upload large scenes file by file (PUT /jobs/{id}/files/{path})"
+            )
+        self.digest.update(chunk)
+        self.pending.append(chunk)
+
+    def on_part_end(self) -> None:
+        if self.field == "params":
+            try:
+                self.form.params = self.params.decode("utf-8")
+            except UnicodeDecodeError as exc:
+                raise InvalidRequest(f"the 'params' field is not UTF-8 text ({exc})") from None
+        elif self.field == "scene":
+            self.archive_ended = True
+        self.headers, self.field = {}, None
+
+    async def flush(self) -> None:
+        """Open the archive file once the scene part began, write the bytes collected, close it at
+        the part's end."""
+        if self.form.archive is None:
+            return
+        if not self._opened:
+            self._opened = True
+            await anyio.Path(self.archive_path.parent).mkdir(parents=True, exist_ok=True)
+            self._out = await anyio.open_file(self.archive_path, "wb")
+        if self._out is None:
+            return
+        if self.pending:
+            data = b"".join(self.pending)
+            self.pending.clear()
+            await self._out.write(data)
+        if self.archive_ended:
+            await self.close()
+
+    async def close(self) -> None:
+        if self._out is not None:
+            out, self._out = self._out, None
+            await out.aclose()
+
+
 async def receive_form(
     content_type: str, stream: AsyncIterator[bytes], archive_path: Path, max_archive_bytes: int
 ) -> ReceivedForm:
@@ -378,94 +489,20 @@ async def receive_form(
     if mime != b"multipart/form-data" or b"boundary" not in options:
         raise InvalidRequest(f"expected a multipart/form-data body with a boundary, got content type {content_type!r}")
     form = ReceivedForm()
-    state: dict[str, object] = {"headers": {}, "field": None, "name": b"", "value": b""}
-    params = bytearray()
-    digest = hashlib.sha256()
-    out: BinaryIO | None = None
-
-    def on_header_field(data: bytes, start: int, end: int) -> None:
-        state["name"] = bytes(state["name"]) + data[start:end]  # type: ignore[arg-type]
-
-    def on_header_value(data: bytes, start: int, end: int) -> None:
-        state["value"] = bytes(state["value"]) + data[start:end]  # type: ignore[arg-type]
-
-    def on_header_end() -> None:
-        headers = state["headers"]
-        headers[bytes(state["name"]).lower()] = bytes(state["value"])  # type: ignore[index, arg-type]
-        state["name"], state["value"] = b"", b""
-
-    def on_headers_finished() -> None:
-        nonlocal out
-        headers: dict[bytes, bytes] = state["headers"]  # type: ignore[assignment]
-        _, disposition = parse_options_header(headers.get(b"content-disposition", b""))
-        name = disposition.get(b"name", b"").decode("utf-8", "replace")
-        if name == "params":
-            if form.params is not None:
-                raise InvalidRequest("the form field 'params' appears twice")
-        elif name == "scene":
-            if form.archive is not None:
-                raise InvalidRequest("the form field 'scene' appears twice; send one archive per job")
-            form.archive = archive_path
-            form.filename = disposition.get(b"filename", b"").decode("utf-8", "replace") or None
-            archive_path.parent.mkdir(parents=True, exist_ok=True)
-            out = open(archive_path, "wb")  # noqa: SIM115 - closed in on_part_end or below
-        else:
-            raise InvalidRequest(
-                f"unexpected form field {name!r}: a job takes 'scene' (the archive) and 'params' (JSON)"
-            )
-        state["field"] = name
-
-    def on_part_data(data: bytes, start: int, end: int) -> None:
-        chunk = data[start:end]
-        if state["field"] == "params":
-            params.extend(chunk)
-            if len(params) > MAX_PARAMS_BYTES:
-                raise InvalidRequest(f"the 'params' field is longer than {MAX_PARAMS_BYTES} bytes")
-        else:
-            form.archive_size += len(chunk)
-            if form.archive_size > max_archive_bytes:
-                raise PayloadTooLarge(
-                    f"the scene archive is larger than {max_archive_bytes} bytes, the limit per job; "
-                    "upload large scenes file by file (PUT /jobs/{id}/files/{path})"
-                )
-            digest.update(chunk)
-            assert out is not None
-            out.write(chunk)
-
-    def on_part_end() -> None:
-        nonlocal out
-        if state["field"] == "params":
-            try:
-                form.params = params.decode("utf-8")
-            except UnicodeDecodeError as exc:
-                raise InvalidRequest(f"the 'params' field is not UTF-8 text ({exc})") from None
-        elif out is not None:
-            out.close()
-            out = None
-        state["headers"], state["field"] = {}, None
-
-    parser = MultipartParser(
-        options[b"boundary"],
-        {
-            "on_header_field": on_header_field,
-            "on_header_value": on_header_value,
-            "on_header_end": on_header_end,
-            "on_headers_finished": on_headers_finished,
-            "on_part_data": on_part_data,
-            "on_part_end": on_part_end,
-        },
-    )
+    state = _FormState(form, archive_path, max_archive_bytes)
+    parser = MultipartParser(options[b"boundary"], state.callbacks())
     try:
         async for chunk in stream:
             parser.write(chunk)
+            await state.flush()
         parser.finalize()
+        await state.flush()
     except FormParserError as exc:
         raise InvalidRequest(f"malformed multipart body: {exc}") from None
     finally:
-        if out is not None:
-            out.close()
+        await state.close()
     if form.archive is not None:
-        form.archive_sha256 = digest.hexdigest()
+        form.archive_sha256 = state.digest.hexdigest()
     return form
 
 
@@ -500,11 +537,11 @@ async def receive_file(stream: AsyncIterator[bytes], target: Path, path: str, ma
         PayloadTooLarge: more than ``max_bytes``.
         InvalidUpload: content that does not match the file's extension.
     """
-    target.parent.mkdir(parents=True, exist_ok=True)
+    await anyio.Path(target.parent).mkdir(parents=True, exist_ok=True)
     digest = hashlib.sha256()
     size = 0
     head = b""
-    with open(target, "wb") as out:
+    async with await anyio.open_file(target, "wb") as out:
         async for chunk in stream:
             if len(head) < len(MAGIC_HEAD):
                 head += chunk[: len(MAGIC_HEAD) - len(head)]
@@ -514,7 +551,7 @@ async def receive_file(stream: AsyncIterator[bytes], target: Path, path: str, ma
             if size > max_bytes:
                 raise PayloadTooLarge(f"{path}: larger than {max_bytes} bytes, the limit for one file")
             digest.update(chunk)
-            out.write(chunk)
+            await out.write(chunk)
     if len(head) < len(MAGIC_HEAD):
         check_magic(path, head)
     return size, digest.hexdigest()

@@ -54,14 +54,14 @@ def _read(services: Services, key: str) -> bytes:
     response_class=Response,
     responses={200: {"description": "The file as uploaded.", "content": {"application/octet-stream": BINARY_SCHEMA}}},
 )
-async def input_file(job_id: str, path: str, request: Request, services: ServicesDep, owner: OwnerDep) -> Response:
-    found = await to_thread.run_sync(_input, services, owner, job_id, path)
+def input_file(job_id: str, path: str, request: Request, services: ServicesDep, owner: OwnerDep) -> Response:
+    found = _input(services, owner, job_id, path)
     etag = f'"{found.sha256}"'
     name = PurePosixPath(path).name
     headers = {"Content-Disposition": f'inline; filename="{name}"', "X-Content-SHA256": found.sha256}
     if is_cached(request, etag):
         return Response(status_code=304, headers=headers | {"ETag": etag})
-    data = await to_thread.run_sync(_read, services, found.key)
+    data = _read(services, found.key)
     media = MEDIA.get(PurePosixPath(path).suffix.lower(), "application/octet-stream")
     return bytes_response(request, data, media, etag, headers)
 
@@ -75,7 +75,7 @@ async def input_file(job_id: str, path: str, request: Request, services: Service
     response_class=Response,
     responses={200: {"description": "Binary PLY.", "content": {"application/octet-stream": BINARY_SCHEMA}}},
 )
-async def cloud(
+def cloud(
     job_id: str,
     request: Request,
     services: ServicesDep,
@@ -84,16 +84,15 @@ async def cloud(
     max_points: Annotated[int, Query(ge=1, le=5_000_000, description="Point budget.")] = 300_000,
 ) -> Response:
     if source == "fused":
-        row = await to_thread.run_sync(jobs.find_artifact, services, owner, job_id, "points.ply", "point cloud")
+        row = jobs.find_artifact(services, owner, job_id, "points.ply", "point cloud")
         key, sha = row.key, row.sha256
     else:
-        found = await to_thread.run_sync(_input, services, owner, job_id, "gt_points.ply")
+        found = _input(services, owner, job_id, "gt_points.ply")
         key, sha = found.key, found.sha256
     etag = f'"{sha}.{max_points}"'
     if is_cached(request, etag):
         return Response(status_code=304, headers={"ETag": etag})
-    data = await to_thread.run_sync(_read, services, key)
-    result = await to_thread.run_sync(decimate_cloud, data, max_points, f"the {source} cloud of job {job_id}")
+    result = decimate_cloud(_read(services, key), max_points, f"the {source} cloud of job {job_id}")
     headers = {
         "X-Points-Total": str(result.total),
         "X-Points-Kept": str(result.kept),
@@ -128,6 +127,8 @@ async def _head(services: Services, key: str, size: int = 64) -> bytes:
     responses={200: {"description": "A JSON list, one object per view, in view order."}},
 )
 async def cameras(job_id: str, services: ServicesDep, owner: OwnerDep) -> Response:
+    # async: it reads only the head of each depth map, through the storage's async range stream;
+    # its other reads go through the threadpool.
     items = []
     for view_id, cam_key, depth_key, depth_name in await to_thread.run_sync(_camera_rows, services, owner, job_id):
         width, height = pfm_size(await _head(services, depth_key), depth_name)
@@ -174,7 +175,7 @@ def _error_map(services: Services, owner: str, job_id: str, view_id: int) -> tup
         200: {"content": {"image/png": BINARY_SCHEMA, "application/octet-stream": BINARY_SCHEMA}, "description": "Map"}
     },
 )
-async def error_map(
+def error_map(
     job_id: str,
     view_id: ViewId,
     request: Request,
@@ -182,11 +183,11 @@ async def error_map(
     owner: OwnerDep,
     format: Annotated[DepthFormat, Query(description="png (16-bit) or npy (float32); pfm is not offered.")] = "png",
 ) -> Response:
-    error, tag = await to_thread.run_sync(_error_map, services, owner, job_id, view_id)
+    error, tag = _error_map(services, owner, job_id, view_id)
     etag = f'"{tag}.error.{format}"'
     headers = {"Content-Disposition": f'attachment; filename="{job_id}_error_{view_id:08d}.{format}"'}
     if format == "npy":
         return bytes_response(request, array_to_npy(error), "application/octet-stream", etag, headers)
-    png, lo, hi = await to_thread.run_sync(array_to_png16, error)
+    png, lo, hi = array_to_png16(error)
     headers |= {"X-Value-Min": repr(lo), "X-Value-Max": repr(hi)}
     return bytes_response(request, png, "image/png", etag, headers)

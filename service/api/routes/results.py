@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from anyio import to_thread
 from fastapi import APIRouter, Path, Query, Request, Response
 from pydantic import ValidationError
 
@@ -18,6 +17,8 @@ from service.artifacts import array_to_npy, array_to_png16, pfm_to_array
 from service.errors import StorageError
 
 router = APIRouter(prefix="/jobs/{job_id}", tags=["results"], responses=PROBLEM_RESPONSES)
+# Every handler here is a plain ``def``: FastAPI runs it in its threadpool, so the database and
+# storage reads and the conversions never block the event loop (docs/ARCHITECTURE.md, "Handlers").
 
 ViewId = Annotated[int, Path(ge=0, le=99_999_999, description="The view id (the number in its file names).")]
 Format = Annotated[DepthFormat, Query(description="pfm (as stored), npy (float32 array) or png (16-bit).")]
@@ -47,7 +48,7 @@ def pointcloud(job_id: str, request: Request, services: ServicesDep, owner: Owne
     return artifact_response(request, services, artifact, "application/octet-stream", f"{job_id}.ply")
 
 
-async def _view_map(
+def _view_map(
     kind: str, job_id: str, view_id: int, fmt: str, request: Request, services: ServicesDep, owner: str
 ) -> Response:
     name = jobs.view_artifact_name(kind, view_id)
@@ -60,11 +61,10 @@ async def _view_map(
     headers = {"Content-Disposition": f'attachment; filename="{stem}.{fmt}"', "X-Source-SHA256": artifact.sha256}
     if is_cached(request, etag):
         return Response(status_code=304, headers=headers | {"ETag": etag})
-    data = await to_thread.run_sync(jobs.read_artifact, services, artifact)
-    values = await to_thread.run_sync(pfm_to_array, data)
+    values = pfm_to_array(jobs.read_artifact(services, artifact))
     if fmt == "npy":
         return bytes_response(request, array_to_npy(values), "application/octet-stream", etag, headers)
-    png, lo, hi = await to_thread.run_sync(array_to_png16, values)
+    png, lo, hi = array_to_png16(values)
     headers |= {"X-Value-Min": repr(lo), "X-Value-Max": repr(hi)}
     return bytes_response(request, png, "image/png", etag, headers)
 
@@ -84,10 +84,10 @@ MAP_RESPONSES = DOWNLOAD_RESPONSES | {
     response_class=Response,
     responses=MAP_RESPONSES,
 )
-async def depth(
+def depth(
     job_id: str, view_id: ViewId, request: Request, services: ServicesDep, owner: OwnerDep, format: Format = "pfm"
 ) -> Response:
-    return await _view_map("depth", job_id, view_id, format, request, services, owner)
+    return _view_map("depth", job_id, view_id, format, request, services, owner)
 
 
 @router.get(
@@ -96,16 +96,16 @@ async def depth(
     response_class=Response,
     responses=MAP_RESPONSES,
 )
-async def confidence(
+def confidence(
     job_id: str, view_id: ViewId, request: Request, services: ServicesDep, owner: OwnerDep, format: Format = "pfm"
 ) -> Response:
-    return await _view_map("confidence", job_id, view_id, format, request, services, owner)
+    return _view_map("confidence", job_id, view_id, format, request, services, owner)
 
 
 @router.get("/metrics", response_model=ReconstructionMetrics, summary="What the reconstruction measured")
-async def metrics(job_id: str, services: ServicesDep, owner: OwnerDep) -> ReconstructionMetrics:
+def metrics(job_id: str, services: ServicesDep, owner: OwnerDep) -> ReconstructionMetrics:
     artifact = jobs.find_artifact(services, owner, job_id, "metrics.json", "metrics")
-    data = await to_thread.run_sync(jobs.read_artifact, services, artifact)
+    data = jobs.read_artifact(services, artifact)
     try:
         return ReconstructionMetrics.model_validate_json(data)
     except ValidationError as exc:
