@@ -12,14 +12,13 @@ RUN npm run build && test -f ../dashboard/index.html
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
-# libgomp1: torch's OpenMP; libusb, libgl1, libglib2.0-0: open3d's shared libraries.
+# curl for the health check. No torch and no open3d (nor their shared libraries): the API image installs
+# the server extra and sends jobs to the Celery workers (NR2_QUEUE=celery below; the worker images run them).
 RUN apt-get update \
-    && apt-get install -y --no-install-recommends libgomp1 libusb-1.0-0 libgl1 libglib2.0-0 curl \
+    && apt-get install -y --no-install-recommends curl \
     && rm -rf /var/lib/apt/lists/*
 RUN useradd --create-home --uid 10001 nr2
 WORKDIR /opt/nr2
-# The pinned CPU build of torch first (the default index would pull a multi-GB CUDA build).
-RUN pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
 COPY pyproject.toml README.md* ./
 COPY mvs ./mvs
 COPY api_schemas ./api_schemas
@@ -28,9 +27,9 @@ COPY worker ./worker
 COPY nr2_cli ./nr2_cli
 COPY nr2_client ./nr2_client
 COPY --from=dashboard /src/dashboard ./service/dashboard
-RUN pip install . && mkdir -p /var/lib/nr2 && chown nr2 /var/lib/nr2
+RUN pip install '.[server]' && mkdir -p /var/lib/nr2 && chown nr2 /var/lib/nr2
 USER nr2
-ENV NR2_DATA_DIR=/var/lib/nr2 NR2_HOST=0.0.0.0 NR2_PORT=8000
+ENV NR2_DATA_DIR=/var/lib/nr2 NR2_HOST=0.0.0.0 NR2_PORT=8000 NR2_QUEUE=celery
 EXPOSE 8000
 HEALTHCHECK --interval=10s --timeout=5s --start-period=20s --retries=5 \
     CMD curl -fsS http://127.0.0.1:8000/readyz || exit 1

@@ -22,7 +22,7 @@ COPY service ./service
 COPY worker ./worker
 COPY nr2_cli ./nr2_cli
 COPY nr2_client ./nr2_client
-RUN pip install '.[sfm]' && mkdir -p /var/lib/nr2 && chown nr2 /var/lib/nr2
+RUN pip install '.[worker,sfm]' && mkdir -p /var/lib/nr2 && chown nr2 /var/lib/nr2
 USER nr2
 ENV NR2_DATA_DIR=/var/lib/nr2 NR2_QUEUE=celery NR2_DEVICE=cuda
 HEALTHCHECK --interval=30s --timeout=20s --start-period=60s --retries=3 \

@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 
 from mvs.errors import MVSError
-from mvs.evaluation import resample_gt
 from mvs.io.cams import read_cam
 from mvs.io.images import image_size
 from mvs.io.pfm import read_pfm
@@ -150,6 +149,10 @@ def depth_error_map(
             pred_cam = read_cam(root / "depth_cam.txt")
         except MVSError as exc:
             raise StorageError(str(exc)) from None
+    # Imported here, not at the top: mvs.evaluation imports torch, which the API image (nr2[server]) does
+    # not hold. resample_gt itself is numpy only; issue #12 (point 3) gives it a torch-free home.
+    from mvs.evaluation import resample_gt
+
     gt_here = resample_gt(gt, gt_cam, pred_cam, (depth.shape[1], depth.shape[0]))
     valid = np.isfinite(depth) & (depth > 0) & np.isfinite(gt_here) & (gt_here > 0)
     error = np.full(depth.shape, np.nan, dtype=np.float32)

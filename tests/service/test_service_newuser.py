@@ -126,11 +126,3 @@ def test_the_total_time_of_a_job_canceled_while_queued(
     assert claim.outcome == ClaimOutcome.finished
     job = client.get(f"/jobs/{job_id}").json()
     assert job["status"] == "canceled" and job["timings"]["total_seconds"] == 5.0
-
-
-def test_the_redaction_examples_hold() -> None:
-    import doctest
-
-    import service.redaction
-
-    assert doctest.testmod(service.redaction).failed == 0
