@@ -296,3 +296,59 @@ def test_no_checkpoint_is_committed_twice() -> None:
             by_digest.setdefault(hashlib.sha256((ROOT / name).read_bytes()).hexdigest(), []).append(name)
     assert [names for names in by_digest.values() if len(names) > 1] == []
     assert "mvs/weights/nr2net.pt" in listed.stdout.split()
+
+
+# --------------------------------------------------------------------------- handlers
+
+
+ASYNC_CHECKED = ("service.api.routes", "service.jobs", "service.uploads", "service.api.downloads")
+
+
+def _chain(node: ast.AST) -> str:
+    """``a.b.c`` of an attribute chain (empty for anything else)."""
+    parts = []
+    while isinstance(node, ast.Attribute):
+        parts.append(node.attr)
+        node = node.value
+    if isinstance(node, ast.Name):
+        parts.append(node.id)
+        return ".".join(reversed(parts))
+    return ""
+
+
+def _blocking_calls(fn: ast.AsyncFunctionDef, coroutines: set[str]) -> list[str]:
+    """Calls in ``fn``'s own body (not in lambdas or nested functions) that block: the job store, the
+    object storage (but its async ``stream``), ``open``, or a function handed ``services`` first."""
+    found = []
+    awaited = {id(n.value) for n in ast.walk(fn) if isinstance(n, ast.Await)}
+    todo = list(fn.body)
+    while todo:
+        node = todo.pop()
+        if isinstance(node, ast.Lambda | ast.FunctionDef | ast.AsyncFunctionDef):
+            continue
+        todo.extend(ast.iter_child_nodes(node))
+        if not isinstance(node, ast.Call) or id(node) in awaited:
+            continue
+        name = _chain(node.func)
+        store = name.startswith(("services.store.", "services.storage.")) and not name.endswith(".stream")
+        domain = bool(node.args) and isinstance(node.args[0], ast.Name) and node.args[0].id == "services"
+        if store or name == "open" or (domain and name.rsplit(".", 1)[-1] not in coroutines):
+            found.append(f"line {node.lineno}: {name}(...)")
+    return found
+
+
+def test_async_functions_of_the_api_never_block_the_event_loop() -> None:
+    """An ``async def`` of the API sends the database, the storage and files through anyio (or is a
+    plain ``def``, which FastAPI runs in its threadpool): see docs/ARCHITECTURE.md, "Handlers"."""
+    checked = [name for name in modules() if _within(name, ASYNC_CHECKED)]
+    trees = {name: ast.parse(modules()[name].read_text()) for name in checked}
+    coroutines = {n.name for tree in trees.values() for n in ast.walk(tree) if isinstance(n, ast.AsyncFunctionDef)}
+    blocking = [
+        f"{name}.{fn.name} {call}"
+        for name, tree in trees.items()
+        for fn in ast.walk(tree)
+        if isinstance(fn, ast.AsyncFunctionDef)
+        for call in _blocking_calls(fn, coroutines)
+    ]
+    assert len(coroutines) >= 6, coroutines  # the parser sees the async functions
+    assert blocking == []

@@ -65,7 +65,7 @@ async def job_events(services: Services, job_id: str, version: int, log_next: in
             last_sent = time.monotonic()
         if row.version != version:
             version = row.version
-            job = jobs.job_view(row, services.store.fusion_seconds_per_view())
+            job = jobs.job_view(row, await to_thread.run_sync(services.store.fusion_seconds_per_view))
             yield _event("progress", job.model_dump(mode="json"), f"{version}:{log_next}")
             last_sent = time.monotonic()
         if JobStatus(row.status).terminal and not lines:
