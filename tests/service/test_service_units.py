@@ -192,6 +192,42 @@ def test_threads_per_job_shares_the_cores(monkeypatch) -> None:
     assert threads_per_job(5, 3) == 5
 
 
+def test_one_thread_policy_for_the_celery_child_and_the_in_process_executor(monkeypatch, tmp_path) -> None:
+    import os
+
+    import worker.inprocess
+    from service.context import connect
+    from worker.context import build_worker_context
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 8)
+    built = []
+
+    def recording(*args, **kwargs):
+        built.append(build_worker_context(*args, **kwargs))
+        return built[-1]
+
+    monkeypatch.setattr(worker.inprocess, "build_worker_context", recording)
+    settings = Settings(data_dir=tmp_path, inprocess_workers=4)
+    db, store, storage = connect(settings)
+    try:
+        assert build_worker_context(settings, store, storage, jobs_at_once=1).engine.threads == 8  # a Celery child
+        queue = worker.inprocess.inprocess_executor(settings, store, storage)
+        queue.close()
+        assert [c.engine.threads for c in built] == [2] and queue.starts_empty  # 4 jobs share the 8 cores
+        pinned = settings.model_copy(update={"torch_threads": 3})
+        assert build_worker_context(pinned, store, storage, jobs_at_once=4).engine.threads == 3
+    finally:
+        db.dispose()
+
+
+def test_the_api_without_the_in_process_executor_asks_for_celery(tmp_path) -> None:
+    from service.context import build_services
+    from service.errors import ServiceConfigError
+
+    with pytest.raises(ServiceConfigError, match="NR2_QUEUE=inprocess .* NR2_QUEUE=celery"):
+        build_services(Settings(data_dir=tmp_path, queue=QueueKind.inprocess))
+
+
 def test_engine_applies_its_thread_count(tmp_path) -> None:
     import torch
 
