@@ -3,7 +3,7 @@
 - :class:`CeleryQueue`: Celery over Redis, for workers on any number of machines.
 - ``worker.inprocess.InProcessQueue``: a thread pool inside the API process, the embedded default
   (no broker). It runs the worker's pipeline, so it is the worker's: the caller that builds the API
-  (``nr2 serve``) hands it over as a :data:`QueueFactory` (this package never imports ``worker``).
+  (``nr2 serve``) hands it over as a ``service.context.QueueFactory`` (``service`` never imports ``worker``).
 - Tests use a fake that records job ids (``tests/service/svc_helpers.py``).
 
 A queue carries job ids only. The job store is the truth: a lost or duplicated message is
