@@ -159,6 +159,39 @@ def test_nothing_the_api_imports_imports_torch_or_open3d() -> None:
     assert heavy_reached("service.api.app") == []
 
 
+def _imported_at_import_time(name: str) -> set[str]:
+    """The project modules ``name`` imports in its top-level statements (what importing it runs)."""
+    tree = ast.parse(modules()[name].read_text())
+    found: set[str] = set()
+    for node in tree.body:
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            found.add(node.module)
+            found.update(f"{node.module}.{alias.name}" for alias in node.names)
+    return {m for m in found if m in modules()}
+
+
+def test_no_module_imports_itself_back_at_import_time() -> None:
+    graph = {name: _imported_at_import_time(name) for name in modules()}
+    state: dict[str, int] = {}
+    cycles: list[list[str]] = []
+
+    def visit(name: str, path: list[str]) -> None:
+        state[name] = 1
+        for target in sorted(graph[name]):
+            if state.get(target) == 1:
+                cycles.append(path[path.index(target) :] + [target])
+            elif target not in state:
+                visit(target, path + [target])
+        state[name] = 2
+
+    for name in sorted(graph):
+        if name not in state:
+            visit(name, [name])
+    assert cycles == []
+
+
 BLOCK_HEAVY = textwrap.dedent(
     """
     import importlib.abc
