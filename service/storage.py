@@ -15,7 +15,6 @@ import os
 from collections.abc import AsyncIterator
 from datetime import timedelta
 from pathlib import Path
-from typing import BinaryIO
 from urllib.parse import urlparse
 
 import obstore
@@ -163,13 +162,6 @@ class ObjectStorage:
             raise self._fail(key, exc) from exc
         os.replace(tmp, path)
         return size, digest.hexdigest()
-
-    def copy_to(self, key: str, out: BinaryIO) -> None:
-        try:
-            for chunk in obstore.get(self.store, key).stream(min_chunk_size=CHUNK):
-                out.write(chunk)
-        except ERRORS as exc:
-            raise self._fail(key, exc) from exc
 
     def size(self, key: str) -> int:
         try:
