@@ -4,9 +4,13 @@ from __future__ import annotations
 
 from datetime import datetime
 from enum import StrEnum
-from typing import Any, Literal, get_args
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+# The job parameters are declared once, torch-free, in mvs.params; FUSION_MODES and FusionMode are
+# re-exported as the API's names of the engine's one list (metrics.json, the client and the worker use them).
+from mvs.params import FUSION_MODES, JOB_PARAMS, ConfidenceRule, FusionMode, Precision, SfmMatcher  # noqa: F401
 
 
 class JobStatus(StrEnum):
@@ -61,19 +65,17 @@ STAGE_PERCENT: dict[JobStage, tuple[float, float]] = {
 depth stage passes it."""
 
 
-FusionMode = Literal["nr2", "d2hc", "fixed"]
-"""``nr2``: the paper's dynamic fusion, whose confidence threshold depends on the number of
-consistent views; ``d2hc``: dynamic consistency with D2HC-RMVSNet's fixed confidence threshold;
-``fixed``: one fixed consistency test (the classic MVSNet fusion).
-
-The one list of fusion modes of the API, the worker, the client and ``metrics.json``; the engine's
-``mvs.fusion.FUSION_MODES`` must name the same modes (a test compares them)."""
-
-FUSION_MODES: tuple[str, ...] = get_args(FusionMode)
-"""The fusion modes as a tuple, in the order of :data:`FusionMode`."""
-
-Precision = Literal["auto", "fp32", "fp16", "bf16"]
-SfmMatcher = Literal["exhaustive", "sequential"]
+def _field(name: str) -> Any:
+    """The pydantic field of a job parameter: default, bounds and description from :data:`JOB_PARAMS`."""
+    spec = JOB_PARAMS[name]
+    return Field(
+        spec.default,
+        ge=spec.api_ge,
+        le=spec.api_le,
+        min_length=spec.min_length,
+        max_length=spec.max_length,
+        description=spec.doc,
+    )
 
 
 class JobParams(BaseModel):
@@ -84,37 +86,18 @@ class JobParams(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    num_depth: int = Field(256, ge=8, le=1024, description="Depth planes per reference view.")
-    max_dim: int = Field(
-        640, ge=64, le=4096, description="Longest image side after downscaling (never upscaled), pixels."
-    )
-    views: list[int] | None = Field(
-        None,
-        min_length=2,
-        max_length=10000,
-        description="Ids of the views to reconstruct (at least 2); null for every view of the scene.",
-    )
-    num_src: int = Field(4, ge=1, le=10, description="Source views per reference view.")
-    fusion: FusionMode = Field("nr2", description="Fusion of the depth maps into one point cloud.")
-    precision: Precision = Field("auto", description="Arithmetic of the network on the worker's device.")
-    sfm_max_dim: int = Field(
-        1600,
-        ge=64,
-        le=8192,
-        description="Photos without cameras: longest side for structure from motion (features, undistorted images).",
-    )
-    sfm_matcher: SfmMatcher = Field(
-        "exhaustive",
-        description="Photos without cameras: match every pair (exhaustive) or each photo with its next ones "
-        "in name order (sequential, for walks and videos).",
-    )
-    sfm_refine_principal_point: bool = Field(
-        False, description="Photos without cameras: let bundle adjustment move the principal point off centre."
-    )
-    confidence: Literal["max", "mass"] = Field(
-        "mass", description="Confidence rule: 'max' (the paper's max probability) or 'mass' (probability mass of "
-        "the winner and its confidence_radius neighbours, as MVSNet); fusion thresholds apply to it.")
-    confidence_radius: int = Field(2, ge=0, le=8, description="Neighbours on each side counted by 'mass'.")
+    # Defaults, bounds and descriptions: mvs.params (the one definition); the names are checked below.
+    num_depth: int = _field("num_depth")
+    max_dim: int = _field("max_dim")
+    views: list[int] | None = _field("views")
+    num_src: int = _field("num_src")
+    fusion: FusionMode = _field("fusion")
+    precision: Precision = _field("precision")
+    sfm_max_dim: int = _field("sfm_max_dim")
+    sfm_matcher: SfmMatcher = _field("sfm_matcher")
+    sfm_refine_principal_point: bool = _field("sfm_refine_principal_point")
+    confidence: ConfidenceRule = _field("confidence")
+    confidence_radius: int = _field("confidence_radius")
 
     @field_validator("views")
     @classmethod
@@ -128,6 +111,10 @@ class JobParams(BaseModel):
         if duplicated:
             raise ValueError(f"view ids must be unique, got {duplicated} more than once")
         return sorted(views)
+
+
+if list(JobParams.model_fields) != list(JOB_PARAMS):  # checked by construction, at import
+    raise TypeError(f"JobParams has fields {list(JobParams.model_fields)}; mvs.params.JOB_PARAMS {list(JOB_PARAMS)}")
 
 
 class JobTimings(BaseModel):

@@ -42,6 +42,7 @@ from mvs.io.cams import Camera
 from mvs.io.images import image_size
 from mvs.io.pfm import read_pfm
 from mvs.model.checkpoint import load_model
+from mvs.params import DEVICE, MAX_DIM, NUM_DEPTH, NUM_SRC, PRECISION
 from mvs.scene import CAM_DIR, GT_DEPTH_DIR, IMAGE_DIR, PAIR_FILE, Scene, load_scene, prepare_view
 
 THRESHOLDS = (0.01, 0.02, 0.05, 0.10)
@@ -196,12 +197,12 @@ class Method(Protocol):
 class NCCMethod:
     """The plane-sweep NCC baseline (:mod:`mvs.baselines.plane_sweep_ncc`) as an evaluation method."""
 
-    num_depth: int = 256
-    max_dim: int = 640
-    num_src: int = 4
+    num_depth: int = NUM_DEPTH.default
+    max_dim: int = MAX_DIM.default
+    num_src: int = NUM_SRC.default
     window: int = 7
     best_k: int = 2
-    device: str = "auto"
+    device: str = DEVICE.default
 
     def __post_init__(self) -> None:
         check_ncc_params(self.num_depth, self.window, self.best_k, self.num_src)
@@ -229,11 +230,11 @@ class NetworkMethod:
     def __init__(
         self,
         checkpoint: str | os.PathLike | None,
-        num_depth: int = 256,
-        max_dim: int = 640,
-        num_src: int = 4,
-        device: str = "auto",
-        precision: str = "auto",
+        num_depth: int = NUM_DEPTH.default,
+        max_dim: int = MAX_DIM.default,
+        num_src: int = NUM_SRC.default,
+        device: str = DEVICE.default,
+        precision: str = PRECISION.default,
     ) -> None:
         self.checkpoint = None if checkpoint is None else Path(checkpoint)
         self.model, self.meta = load_model(self.checkpoint)

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from mvs import params
 from mvs.check import check_shape
 from mvs.errors import ConfigError
 from mvs.geometry import inverse_depth_hypotheses, relative_projection
@@ -25,8 +26,6 @@ from mvs.model.fast_sweep import FastSweep, Sections
 from mvs.model.features import standardize_images
 from mvs.model.nr2net import NR2Net
 
-PRECISIONS = ("auto", "fp32", "bf16", "fp16")
-CONFIDENCES = ("max", "mass")
 ENGINES = ("fast", "reference")
 
 
@@ -173,8 +172,7 @@ def cpu_has_bf16() -> bool:
 
 def resolve_precision(precision: str, device: torch.device) -> str:
     """"auto" -> bf16 on CPUs with native bf16 and on CUDA with bf16 support, else fp16 on CUDA, else fp32."""
-    if precision not in PRECISIONS:
-        raise ConfigError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    params.PRECISION.check("precision", precision)
     if precision != "auto":
         if precision == "fp16" and device.type == "cpu":
             raise ConfigError("precision fp16 is for CUDA; use bf16 on the CPU")
@@ -194,18 +192,15 @@ def autocast(device: torch.device, precision: str) -> contextlib.AbstractContext
 
 @dataclass(frozen=True)
 class InferenceOptions:
-    """Test-time settings.
+    """Test-time settings. The fields shared with :class:`mvs.params.ReconstructParams` are the same
+    :class:`mvs.params.Param` (default, range and meaning there); the others are the estimator's own.
+
+    ``confidence`` defaults to ``"max"`` here, deliberately unlike a reconstruction's ``"mass"``: the
+    estimator on its own (``nr2 evaluate``, the tests, the benchmarks) reproduces the paper's rule; a
+    reconstruction passes its own rule (:meth:`of`).
 
     Attributes:
-        num_depth: D, depth planes (paper: 512 at test time).
-        num_src: source views per reference (best first from pair.txt).
-        precision: "auto", "fp32", "bf16" (CPU or CUDA) or "fp16" (CUDA).
-        device: "auto", "cpu", "cuda", "cuda:1", ...
         sweep: "forward" (near to far; the paper at test time), "backward", or None for the model config's.
-        refine_radius: neighbours on each side for the sub-plane refinement (0 disables it).
-        confidence: "max" (the paper's: probability of the winning plane) or "mass" (probability mass of
-            the winner and its ``confidence_radius`` neighbours on each side, as MVSNet).
-        confidence_radius: neighbours on each side counted by ``confidence="mass"``.
         engine: "fast" (:class:`mvs.model.fast_sweep.FastSweep`, the default) or "reference"
             (:meth:`NR2Net.sweep`, the training path); the same maths, equal within float rounding.
         channels_last: NHWC memory format in the fast engine (faster on CPUs; same maths).
@@ -214,35 +209,30 @@ class InferenceOptions:
             eager execution with a warning when it fails).
     """
 
-    num_depth: int = 256
-    num_src: int = 4
-    precision: str = "auto"
-    device: str = "auto"
+    num_depth: int = params.NUM_DEPTH.field()
+    num_src: int = params.NUM_SRC.field()
+    precision: str = params.PRECISION.field()
+    device: str = params.DEVICE.field()
     sweep: str | None = None
-    refine_radius: int = 1
-    confidence: str = "max"
-    confidence_radius: int = 2
+    refine_radius: int = params.REFINE_RADIUS.field()
+    confidence: str = params.CONFIDENCE.field(default="max")  # the paper's rule: see the docstring
+    confidence_radius: int = params.CONFIDENCE_RADIUS.field()
     engine: str = "fast"
     channels_last: bool = True
     compile: bool = False
 
     def __post_init__(self) -> None:
-        if self.num_depth < 2:
-            raise ConfigError(f"num_depth must be >= 2, got {self.num_depth}")
-        if self.num_src < 1:
-            raise ConfigError(f"num_src must be >= 1, got {self.num_src}")
+        params.check_params(self)
         if self.sweep is not None and self.sweep not in SWEEPS:
             raise ConfigError(f"sweep must be one of {SWEEPS}, got {self.sweep!r}")
-        if self.precision not in PRECISIONS:
-            raise ConfigError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
-        if self.confidence not in CONFIDENCES:
-            raise ConfigError(f"confidence must be one of {CONFIDENCES}, got {self.confidence!r}")
-        if self.confidence_radius < 0:
-            raise ConfigError(f"confidence_radius must be >= 0, got {self.confidence_radius}")
-        if self.refine_radius < 0:
-            raise ConfigError(f"refine_radius must be >= 0, got {self.refine_radius}")
         if self.engine not in ENGINES:
             raise ConfigError(f"engine must be one of {ENGINES}, got {self.engine!r}")
+
+    @classmethod
+    def of(cls, reconstruct: params.ReconstructParams, **overrides: object) -> InferenceOptions:
+        """The options of a reconstruction: every field the two share, taken from ``reconstruct``."""
+        shared = params.params_of(cls).keys() & params.params_of(type(reconstruct)).keys()
+        return cls(**{name: getattr(reconstruct, name) for name in sorted(shared)}, **overrides)
 
 
 @dataclass

@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from api_schemas.metrics import ReconstructionMetrics
-from mvs.errors import ConfigError, MVSError, SceneError
-from mvs.fusion import FUSION_MODES, FusionParams, FusionReport, fuse_depth_dir
+from mvs.errors import MVSError, SceneError
+from mvs.fusion import FusionParams, FusionReport, fuse_depth_dir
 from mvs.inference import DepthEstimator, InferenceOptions
 from mvs.io.cams import write_cam
 from mvs.io.layout import ViewFiles, view_done, view_files
@@ -31,68 +31,15 @@ from mvs.metrics import compute_metrics
 from mvs.metrics.report import METRICS_FILE, write_metrics
 from mvs.model.checkpoint import load_model
 from mvs.model.nr2net import NR2Net
+from mvs.params import ReconstructParams
 from mvs.previews import write_view_previews
 from mvs.scene import Scene, load_scene, prepare_view
 
 STAGES = ("loading", "depth", "fusion", "metrics", "done")
-DEFAULT_CONFIDENCE = "mass"
-DEFAULT_CONFIDENCE_RADIUS = 2
-"""The confidence rule of jobs that name none (chosen from the measurements in docs/MODEL.md)."""
 
 
 class Canceled(MVSError):
     """The caller asked to stop (checked between views)."""
-
-
-@dataclass(frozen=True)
-class ReconstructParams:
-    """Parameters of one reconstruction (frozen: a job's parameters never change once it is created).
-
-    Attributes:
-        num_depth: depth planes D.
-        max_dim: longest image side after downscaling (the resolution policy of :func:`mvs.scene.processed_size`).
-        views: reference views to compute (None = all); every view of the scene can serve as a source.
-        num_src: source views per reference.
-        fusion: "nr2" (dynamic thresholds), "d2hc" (dynamic consistency, fixed probability) or "fixed".
-        precision: "auto", "fp32", "bf16", "fp16".
-        device: "auto", "cpu", "cuda", ...
-        refine_radius: neighbours used by the sub-plane refinement (0 disables it).
-        confidence: "max" (the paper's max probability) or "mass" (probability mass of the winner and its
-            ``confidence_radius`` neighbours on each side, as MVSNet; see docs/MODEL.md for the choice).
-        confidence_radius: neighbours on each side counted by ``confidence="mass"``.
-    """
-
-    num_depth: int = 256
-    max_dim: int = 640
-    views: tuple[int, ...] | None = None
-    num_src: int = 4
-    fusion: str = "nr2"
-    precision: str = "auto"
-    device: str = "auto"
-    refine_radius: int = 1
-    confidence: str = DEFAULT_CONFIDENCE
-    confidence_radius: int = DEFAULT_CONFIDENCE_RADIUS
-
-    def __post_init__(self) -> None:
-        if self.fusion not in FUSION_MODES:
-            raise ConfigError(f"fusion must be one of {FUSION_MODES}, got {self.fusion!r}")
-        if self.max_dim < 16:
-            raise ConfigError(f"max_dim must be >= 16, got {self.max_dim}")
-        if self.views is not None:
-            object.__setattr__(self, "views", tuple(int(v) for v in self.views))
-        InferenceOptions(**self.inference_kwargs())  # validates the rest
-
-    def inference_kwargs(self) -> dict:
-        """Keyword arguments of :class:`mvs.inference.InferenceOptions`."""
-        return {
-            "num_depth": self.num_depth,
-            "num_src": self.num_src,
-            "precision": self.precision,
-            "device": self.device,
-            "refine_radius": self.refine_radius,
-            "confidence": self.confidence,
-            "confidence_radius": self.confidence_radius,
-        }
 
 
 @dataclass(frozen=True)
@@ -153,7 +100,7 @@ def estimate_depths(
     out = Path(out_dir)
     for sub in ("depths", "confidence", "cams"):
         (out / sub).mkdir(parents=True, exist_ok=True)
-    estimator = DepthEstimator(model, InferenceOptions(**params.inference_kwargs()))
+    estimator = DepthEstimator(model, InferenceOptions.of(params))
     report = DepthReport(precision=estimator.precision, device=str(estimator.device))
     refs = list(params.views) if params.views is not None else scene.view_ids
     todo = [v for v in refs if not (skip_existing and view_done(out, v))]

@@ -9,7 +9,8 @@ from pydantic import ValidationError
 from api_schemas.jobs import JobParams
 from mvs.errors import ConfigError
 from mvs.evaluation import ReliabilityTable
-from mvs.pipeline import ReconstructParams
+from mvs.inference import InferenceOptions
+from mvs.params import ReconstructParams
 from worker.engine import to_reconstruct_params
 
 
@@ -36,8 +37,8 @@ def test_confidence_rule_is_a_job_parameter_from_the_api_to_the_engine() -> None
     params = JobParams(confidence="mass", confidence_radius=1)
     engine = to_reconstruct_params(params, "cpu")
     assert engine.confidence == "mass" and engine.confidence_radius == 1
-    kwargs = engine.inference_kwargs()
-    assert kwargs["confidence"] == "mass" and kwargs["confidence_radius"] == 1
+    options = InferenceOptions.of(engine)
+    assert options.confidence == "mass" and options.confidence_radius == 1
     assert JobParams().confidence == ReconstructParams().confidence  # one default everywhere
     assert ReconstructParams(confidence="max").confidence == "max"  # the paper's rule stays available
     with pytest.raises(ValidationError):

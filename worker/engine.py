@@ -10,9 +10,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from api_schemas.jobs import JobParams
+from mvs.params import ReconstructParams
 
 if TYPE_CHECKING:
-    from mvs.pipeline import ProgressEvent, ReconstructParams, ReconstructResult
+    from mvs.pipeline import ProgressEvent, ReconstructResult
 
 Reconstruct = Callable[..., "ReconstructResult"]
 """``mvs.pipeline.reconstruct`` or a function with its signature."""
@@ -24,19 +25,7 @@ def to_reconstruct_params(params: JobParams, device: str) -> ReconstructParams:
     Raises:
         mvs.errors.ConfigError: a combination the engine refuses.
     """
-    from mvs.pipeline import ReconstructParams
-
-    return ReconstructParams(
-        num_depth=params.num_depth,
-        max_dim=params.max_dim,
-        views=tuple(params.views) if params.views is not None else None,
-        num_src=params.num_src,
-        fusion=params.fusion,
-        precision=params.precision,
-        device=device,
-        confidence=params.confidence,
-        confidence_radius=params.confidence_radius,
-    )
+    return ReconstructParams.from_job(params, device)
 
 
 def threads_per_job(configured: int | None, jobs_at_once: int) -> int:

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from api_schemas.jobs import JobParams, SfmStatus
+from mvs.params import SFM_JOB_PARAMS
 from mvs.scene import CAM_DIR, IMAGE_DIR, PAIR_FILE
 
 if TYPE_CHECKING:
@@ -38,15 +39,11 @@ def is_photo_scene(scene_dir: Path) -> bool:
 
 
 def sfm_options(params: JobParams, threads: int | None) -> Any:
-    """The :class:`mvs.sfm.options.SfmOptions` of a job."""
+    """The :class:`mvs.sfm.options.SfmOptions` of a job: its ``sfm_*`` parameters (see ``SFM_JOB_PARAMS``)."""
     from mvs.sfm.options import SfmOptions
 
-    return SfmOptions(
-        max_dim=params.sfm_max_dim,
-        matcher=params.sfm_matcher,
-        refine_principal_point=params.sfm_refine_principal_point,
-        num_threads=threads or -1,
-    )
+    options = {field: getattr(params, name) for name, field in SFM_JOB_PARAMS.items()}
+    return SfmOptions(**options, num_threads=threads or -1)
 
 
 class SfmReporter:

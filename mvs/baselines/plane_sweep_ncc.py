@@ -41,6 +41,7 @@ from mvs.inference import resolve_device
 from mvs.io.cams import Camera, write_cam
 from mvs.io.layout import view_done, view_files
 from mvs.io.pfm import write_pfm
+from mvs.params import NUM_DEPTH
 from mvs.scene import DEFAULT_DIVISOR, Scene, prepare_view
 
 # Variance floor (intensities in [0, 1]): a window whose standard deviation is well below one grey level
@@ -186,7 +187,7 @@ def ncc_depth(
     src_images: Sequence[np.ndarray],
     ref_cam: Camera,
     src_cams: Sequence[Camera],
-    num_depth: int = 256,
+    num_depth: int = NUM_DEPTH.default,
     window: int = 7,
     best_k: int = 2,
     *,
@@ -336,7 +337,7 @@ class _PreparedViews:
 def ncc_view(
     scene: Scene,
     view_id: int,
-    num_depth: int = 256,
+    num_depth: int = NUM_DEPTH.default,
     max_dim: int = 640,
     *,
     num_src: int = 4,
@@ -384,7 +385,7 @@ def ncc_view(
 
 def ncc_views(
     scene: Scene,
-    num_depth: int = 256,
+    num_depth: int = NUM_DEPTH.default,
     max_dim: int = 640,
     *,
     views: Iterable[int] | None = None,
@@ -416,7 +417,7 @@ def ncc_views(
 def ncc_reconstruct(
     scene: Scene,
     out_dir: str | os.PathLike,
-    num_depth: int = 256,
+    num_depth: int = NUM_DEPTH.default,
     max_dim: int = 640,
     *,
     views: Iterable[int] | None = None,

@@ -28,15 +28,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
 
 import torch
 
 from mvs.check import check_shapes, require
 from mvs.errors import ConfigError
-
-FusionMode = Literal["nr2", "d2hc", "fixed"]
-FUSION_MODES: tuple[str, ...] = ("nr2", "d2hc", "fixed")
+from mvs.params import FUSION_MODES, FusionMode
 
 
 @dataclass(frozen=True)

@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 from mvs.errors import ConfigError
+from mvs.params import SFM_MATCHER, SFM_MATCHERS, SFM_MAX_DIM, SFM_REFINE_PRINCIPAL_POINT, SfmMatcher
 
-Matcher = Literal["exhaustive", "sequential"]
-MATCHERS: tuple[str, ...] = ("exhaustive", "sequential")
 CAMERA_MODELS: tuple[str, ...] = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "SIMPLE_PINHOLE", "PINHOLE")
 """COLMAP camera models offered (the mapper refines them; undistortion then makes a pinhole)."""
 CAMERA_MODES: tuple[str, ...] = ("auto", "single", "per-image")
@@ -36,12 +34,12 @@ class SfmOptions:
         seed: random seed of the mapper (fixed for repeatable runs).
     """
 
-    max_dim: int | None = 1600
-    matcher: Matcher = "exhaustive"
+    max_dim: int | None = SFM_MAX_DIM.default
+    matcher: SfmMatcher = SFM_MATCHER.default
     overlap: int = 10
     camera_model: str = "SIMPLE_RADIAL"
     camera_mode: str = "auto"
-    refine_principal_point: bool = False
+    refine_principal_point: bool = SFM_REFINE_PRINCIPAL_POINT.default
     max_features: int = 8192
     min_registered: int = 3
     num_threads: int = -1
@@ -50,8 +48,8 @@ class SfmOptions:
     def __post_init__(self) -> None:
         if self.max_dim is not None and self.max_dim < 64:
             raise ConfigError(f"SfM max_dim must be >= 64 pixels, got {self.max_dim}")
-        if self.matcher not in MATCHERS:
-            raise ConfigError(f"matcher must be one of {', '.join(MATCHERS)}, got {self.matcher!r}")
+        if self.matcher not in SFM_MATCHERS:
+            raise ConfigError(f"matcher must be one of {', '.join(SFM_MATCHERS)}, got {self.matcher!r}")
         if self.camera_model not in CAMERA_MODELS:
             raise ConfigError(f"camera model must be one of {', '.join(CAMERA_MODELS)}, got {self.camera_model!r}")
         if self.camera_mode not in CAMERA_MODES:

@@ -11,6 +11,7 @@ from rich.table import Table
 from mvs.errors import ConfigError
 from mvs.evaluation import NCC_LABEL, EvaluationTable, Method, NCCMethod, NetworkMethod, evaluate, find_scenes
 from mvs.inference import resolve_device
+from mvs.params import MAX_DIM, NUM_DEPTH, NUM_SRC
 from nr2_cli import output
 
 # Figure -> column header; every figure is shown in percent.
@@ -94,9 +95,9 @@ def evaluate_cmd(
     ),
     checkpoint: list[Path] = typer.Option([], "--checkpoint", "-c", help="An NR2-Net checkpoint to evaluate (repeat)."),
     label: list[str] = typer.Option([], "--label", help="Name of each --checkpoint in the tables, in order."),
-    num_depth: int = typer.Option(256, help="Depth planes D (every method)."),
-    max_dim: int = typer.Option(640, help="Longest image side after downscaling (every method)."),
-    num_src: int = typer.Option(4, help="Source views per reference (every method)."),
+    num_depth: int = typer.Option(NUM_DEPTH.default, help="Depth planes D (every method)."),
+    max_dim: int = typer.Option(MAX_DIM.default, help="Longest image side after downscaling (every method)."),
+    num_src: int = typer.Option(NUM_SRC.default, help="Source views per reference (every method)."),
     ncc_window: int = typer.Option(7, help="NCC window side (odd)."),
     ncc_best_k: int = typer.Option(2, help="NCC: mean of the best k source scores per pixel."),
     device: str = typer.Option("auto", help="auto, cpu, cuda, cuda:N."),

@@ -15,6 +15,7 @@ from mvs.importers.scene_writer import ImportOptions, ImportResult
 from mvs.importers.sevenscenes import import_7scenes
 from mvs.importers.strecha import import_strecha
 from mvs.io.cams import DEFAULT_NUM_DEPTH
+from mvs.params import SFM_MATCHER, SFM_MAX_DIM, SFM_REFINE_PRINCIPAL_POINT
 from mvs.sfm.options import CAMERA_MODELS, SfmOptions
 from mvs.sfm.reconstruct import SfmProgress
 from nr2_cli.output import emit_json, info, result
@@ -188,10 +189,10 @@ def images_cmd(
     src: Path = typer.Argument(..., help="Folder of JPEG/PNG photos of one scene (no cameras needed)."),
     out: Path = OUT,
     max_dim: int | None = typer.Option(
-        1600, "--max-dim", help="Longest side for feature extraction and for the undistorted scene images."
+        SFM_MAX_DIM.default, "--max-dim", help="Longest side for feature extraction and for the undistorted images."
     ),
     matcher: str = typer.Option(
-        "exhaustive", "--matcher", help="exhaustive (every pair, unordered photos) or sequential (name order)."
+        SFM_MATCHER.default, "--matcher", help="exhaustive (every pair, unordered photos) or sequential (name order)."
     ),
     overlap: int = typer.Option(10, "--overlap", help="Sequential matching: photos ahead each photo is matched with."),
     camera_model: str = typer.Option(
@@ -203,7 +204,7 @@ def images_cmd(
         help="single (one camera for all), per-image, or auto (single when sizes and EXIF agree).",
     ),
     refine_principal_point: bool = typer.Option(
-        False,
+        SFM_REFINE_PRINCIPAL_POINT.default,
         "--refine-principal-point",
         help="Let bundle adjustment move the principal point (for many well-spread photos from one camera).",
     ),

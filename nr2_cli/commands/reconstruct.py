@@ -3,11 +3,24 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import typer
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from mvs.params import (
+    CONFIDENCE,
+    CONFIDENCE_RADIUS,
+    DEVICE,
+    FUSION,
+    MAX_DIM,
+    NUM_DEPTH,
+    NUM_SRC,
+    PRECISION,
+    Param,
+    ReconstructParams,
+)
 from nr2_cli.output import emit_json, info, result, stderr
 
 
@@ -20,24 +33,30 @@ def _parse_views(text: str | None) -> tuple[int, ...] | None:
         raise typer.BadParameter(f"--views must be comma-separated integers, got {text!r}") from None
 
 
+def _option(spec: Param) -> Any:
+    """A typer option with the default and the meaning of an engine parameter (:mod:`mvs.params`)."""
+    choices = f" One of: {', '.join(spec.choices)}." if spec.choices else ""
+    return typer.Option(spec.default, help=spec.doc + choices)
+
+
 def reconstruct_cmd(
     scene: Path = typer.Argument(..., help="Scene folder in the MVSNet layout (images/, cams/, pair.txt)."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder."),
     checkpoint: Path | None = typer.Option(None, help="NR2-Net checkpoint (default: the shipped model)."),
-    num_depth: int = typer.Option(256, help="Depth planes D."),
-    max_dim: int = typer.Option(640, help="Longest image side after downscaling."),
+    num_depth: int = _option(NUM_DEPTH),
+    max_dim: int = _option(MAX_DIM),
     views: str | None = typer.Option(None, help="Reference views to compute, e.g. 0,3,5 (default: all)."),
-    num_src: int = typer.Option(4, help="Source views per reference."),
-    fusion: str = typer.Option("nr2", help="Fusion mode: nr2, d2hc or fixed."),
-    precision: str = typer.Option("auto", help="auto, fp32, bf16 (CPU/CUDA) or fp16 (CUDA)."),
-    device: str = typer.Option("auto", help="auto, cpu, cuda, cuda:N."),
-    confidence: str = typer.Option("mass", help="Confidence rule: mass (MVSNet's, the default) or max (the paper's)."),
-    confidence_radius: int = typer.Option(2, help="Neighbours on each side counted by --confidence mass."),
+    num_src: int = _option(NUM_SRC),
+    fusion: str = _option(FUSION),
+    precision: str = _option(PRECISION),
+    device: str = _option(DEVICE),
+    confidence: str = _option(CONFIDENCE),
+    confidence_radius: int = _option(CONFIDENCE_RADIUS),
     no_skip: bool = typer.Option(False, "--no-skip", help="Recompute views whose outputs already exist."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """Estimate a depth and a confidence map per view with NR2-Net, then fuse them into a point cloud."""
-    from mvs.pipeline import ProgressEvent, ReconstructParams, reconstruct
+    from mvs.pipeline import ProgressEvent, reconstruct
     from nr2_cli.commands.fuse import print_summary
 
     params = ReconstructParams(

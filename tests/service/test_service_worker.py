@@ -222,10 +222,11 @@ def test_fusion_modes_have_one_list() -> None:
 
     from api_schemas.jobs import FUSION_MODES, FusionMode
     from api_schemas.metrics import FusionSettings
-    from mvs import fusion, pipeline
+    from mvs import fusion, params
 
     assert FUSION_MODES == ("nr2", "d2hc", "fixed") == get_args(FusionMode)
-    assert FUSION_MODES == tuple(fusion.FUSION_MODES) == get_args(fusion.FusionMode) == tuple(pipeline.FUSION_MODES)
+    assert FUSION_MODES is params.FUSION_MODES is fusion.FUSION_MODES  # one list, not copies
+    assert FusionMode is params.FusionMode is fusion.FusionMode
     assert get_args(FusionSettings.model_fields["mode"].annotation) == FUSION_MODES
     assert JobParams.model_json_schema()["properties"]["fusion"]["enum"] == list(FUSION_MODES)
 
