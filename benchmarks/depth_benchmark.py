@@ -339,7 +339,7 @@ def do_compare(args) -> dict:
                       f"load {res['loadavg'][0]:.1f}", flush=True)
     import numpy as np
 
-    from mvs.evaluation import depth_scores
+    from mvs.metrics.scores import depth_scores
 
     a, b = np.load(tmp / "base0.npz"), np.load(tmp / "new0.npz")
     rel = np.abs(a["depth"] - b["depth"]) / a["depth"]

@@ -55,7 +55,7 @@ def measure(device: str, width: int, height: int, depth: int, views: int, precis
         reserved_gb = torch.cuda.max_memory_reserved() / 1e9
     else:
         peak_gb = reserved_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
-    from mvs.evaluation import depth_scores
+    from mvs.metrics.scores import depth_scores
 
     scores = depth_scores(result.depth, sample.gt_depths[0]).figures()
     return {"precision": precision, "engine_precision": est.precision, "fast_engine": est._fast is not None,

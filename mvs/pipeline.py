@@ -1,6 +1,6 @@
 """The scene-level pipeline: per-view NR2-Net depth, then dynamic fusion and metrics.
 
-Output layout of ``out_dir``::
+Output layout of ``out_dir`` (the names: :mod:`mvs.io.layout`)::
 
     depths/{id:08d}.pfm        metric depth at the processed resolution
     confidence/{id:08d}.pfm    max probability
@@ -25,10 +25,10 @@ from mvs.errors import MVSError, SceneError
 from mvs.fusion import FusionParams, FusionReport, fuse_depth_dir
 from mvs.inference import DepthEstimator, InferenceOptions
 from mvs.io.cams import write_cam
-from mvs.io.layout import ViewFiles, view_done, view_files
+from mvs.io.layout import METRICS_FILE, VIEW_DIRS, ViewFiles, view_done, view_files
 from mvs.io.pfm import write_pfm
 from mvs.metrics import compute_metrics
-from mvs.metrics.report import METRICS_FILE, write_metrics
+from mvs.metrics.report import write_metrics
 from mvs.model.checkpoint import load_model
 from mvs.model.nr2net import NR2Net
 from mvs.params import ReconstructParams
@@ -98,7 +98,7 @@ def estimate_depths(
         on_view_written: called with (view id, its files) after a view's files are written.
     """
     out = Path(out_dir)
-    for sub in ("depths", "confidence", "cams"):
+    for sub in VIEW_DIRS:
         (out / sub).mkdir(parents=True, exist_ok=True)
     estimator = DepthEstimator(model, InferenceOptions.of(params))
     report = DepthReport(precision=estimator.precision, device=str(estimator.device))

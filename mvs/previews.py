@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from mvs.io import images
+from mvs.io.layout import preview_files
 
 # Anchors of a perceptually ordered dark-blue -> green -> yellow ramp (sampled by eye, not copied from a library).
 _RAMP = np.array(
@@ -68,10 +69,8 @@ def write_png(path: str | os.PathLike, rgb: np.ndarray) -> None:
 def write_view_previews(out_dir: str | os.PathLike, view_id: int, depth: np.ndarray, confidence: np.ndarray,
                         depth_range: tuple[float, float] | None = None) -> tuple[Path, Path]:
     """``previews/{id:08d}_depth.png`` and ``previews/{id:08d}_confidence.png``; returns both paths."""
-    base = Path(out_dir) / "previews"
     lo, hi = depth_range if depth_range is not None else (None, None)
-    dpath = base / f"{view_id:08d}_depth.png"
-    cpath = base / f"{view_id:08d}_confidence.png"
+    dpath, cpath = preview_files(out_dir, view_id)
     write_png(dpath, colorize_depth(depth, lo, hi))
     write_png(cpath, colorize_confidence(confidence))
     return dpath, cpath

@@ -17,8 +17,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mvs.evaluation import THRESHOLDS, ReliabilityTable, _read_gt, find_scenes, resample_gt
+from mvs.evaluation import ReliabilityTable, _read_gt, find_scenes
 from mvs.inference import DepthEstimator, InferenceOptions, OnlineWTA, index_to_depth, select_sources
+from mvs.metrics.scores import THRESHOLDS, resample_gt
 from mvs.model.checkpoint import load_model
 from mvs.scene import load_scene, prepare_view
 

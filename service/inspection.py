@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 
 from mvs.errors import MVSError
-from mvs.evaluation import resample_gt
 from mvs.io.cams import read_cam
 from mvs.io.images import image_size
 from mvs.io.pfm import read_pfm
 from mvs.io.ply import read_ply, write_ply
+from mvs.metrics.scores import resample_gt
 from service.errors import StorageError
 
 DECIMATION_SEED = 0
@@ -121,7 +121,7 @@ def depth_error_map(
     """|depth - ground truth| in scene units at the depth map's pixels; NaN where either is missing.
 
     The ground truth is resampled to the depth map's pixels by nearest neighbour through the cameras,
-    as ``metrics.json`` does (:func:`mvs.evaluation.resample_gt`). An error below 1e-9 is shown as 1e-9
+    as ``metrics.json`` does (:func:`mvs.metrics.scores.resample_gt`). An error below 1e-9 is shown as 1e-9
     (a PNG of the map reserves 0 for "no value").
 
     Args:

@@ -35,6 +35,7 @@ from api_schemas.jobs import (
     SfmStatus,
     UploadedFile,
 )
+from mvs.io.layout import view_names
 from service.context import Services
 from service.errors import Conflict, InvalidRequest, InvalidScene, InvalidUpload, NotFound, Unavailable
 from service.logs import job_context
@@ -534,8 +535,9 @@ def find_artifact(services: Services, owner: str, job_id: str, name: str, what: 
 
 
 def view_artifact_name(kind: str, view_id: int) -> str:
-    folder = {"depth": "depths", "confidence": "confidence"}[kind]
-    return f"{folder}/{view_id:08d}.pfm"
+    """The stored name of a view's ``depth`` or ``confidence`` map (:mod:`mvs.io.layout`)."""
+    names = view_names(view_id)
+    return {"depth": names.depth, "confidence": names.confidence}[kind]
 
 
 def read_artifact(services: Services, artifact: ArtifactRow) -> bytes:

@@ -13,17 +13,9 @@ from plane_scene import plane_depth, write_plane_scene
 from typer.testing import CliRunner
 
 from mvs.errors import CheckpointError, ConfigError, MVSError, SceneError, ShapeError
-from mvs.evaluation import (
-    DepthPrediction,
-    DepthScores,
-    NCCMethod,
-    NetworkMethod,
-    depth_scores,
-    evaluate,
-    find_scenes,
-    resample_gt,
-)
+from mvs.evaluation import DepthPrediction, NCCMethod, NetworkMethod, evaluate, find_scenes
 from mvs.io.cams import Camera
+from mvs.metrics.scores import DepthScores, depth_scores, resample_gt
 from mvs.model.checkpoint import save_checkpoint
 from mvs.model.config import NR2Config
 from mvs.model.nr2net import build_model

@@ -75,7 +75,8 @@ def test_the_engine_checks_its_ranges(kwargs: dict, message: str) -> None:
 def test_cli_options_follow_the_definition() -> None:
     from nr2_cli.app import build_app
 
-    res = CliRunner().invoke(build_app("reconstruct"), ["reconstruct", "--help"], env={"COLUMNS": "200", "NO_COLOR": "1"})
+    env = {"COLUMNS": "200", "NO_COLOR": "1"}
+    res = CliRunner().invoke(build_app("reconstruct"), ["reconstruct", "--help"], env=env)
     assert res.exit_code == 0, res.output
     text = " ".join(res.output.split())
     assert "default: 256" in text and "nr2, d2hc, fixed" in text

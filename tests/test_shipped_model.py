@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from mvs.evaluation import depth_scores
 from mvs.inference import DepthEstimator, InferenceOptions
+from mvs.metrics.scores import depth_scores
 from mvs.model.checkpoint import SHIPPED_CHECKPOINT, load_model, read_checkpoint
 from mvs.synth import generate_sample
 

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from shipped_regression import EXPECTED, checkpoint_sha256, run_case
 
-from mvs.evaluation import depth_scores
+from mvs.metrics.scores import depth_scores
 from mvs.model.checkpoint import load_model
 
 

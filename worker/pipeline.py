@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from api_schemas.jobs import JobParams, JobStage, JobStatus
+from mvs.io import layout
 from service.errors import StorageError
 from service.logs import job_context
 from service.settings import Settings
@@ -50,23 +51,20 @@ TIMED_STAGES = (JobStage.sfm, JobStage.depth, JobStage.fusion, JobStage.metrics)
 """Stages whose duration goes into the job's timings when the next stage starts."""
 
 
+ARTIFACT_KINDS = {
+    layout.DEPTH_DIR: "depth",
+    layout.CONFIDENCE_DIR: "confidence",
+    layout.CAM_DIR: "camera",
+    layout.PREVIEW_DIR: "preview",
+    layout.POINTS_FILE: "pointcloud",
+    layout.METRICS_FILE: "metrics",
+}
+"""Top-level entry of the output layout (:mod:`mvs.io.layout`) -> kind of the artifact (``Artifact.kind``)."""
+
+
 def artifact_kind(name: str) -> str:
     """The kind of an output file from its name in the output layout."""
-    top = name.split("/", 1)[0]
-    return {
-        "depths": "depth",
-        "confidence": "confidence",
-        "cams": "camera",
-        "previews": "preview",
-        "points.ply": "pointcloud",
-        "metrics.json": "metrics",
-    }.get(top, "other")
-
-
-def view_file_names(view_id: int) -> dict[str, str]:
-    """Names (in the output layout) of the files that make a view complete."""
-    stem = f"{view_id:08d}"
-    return {"depth": f"depths/{stem}.pfm", "confidence": f"confidence/{stem}.pfm", "camera": f"cams/{stem}_cam.txt"}
+    return ARTIFACT_KINDS.get(name.split("/", 1)[0], "other")
 
 
 def default_worker_id() -> str:
@@ -389,7 +387,7 @@ class _JobRun:
             return
         artifacts = {a.name: a for a in self.store.artifacts(self.job_id)}
         for view_id in sorted(stored):
-            names = view_file_names(view_id).values()
+            names = layout.view_names(view_id)
             if not all(n in artifacts for n in names):
                 continue
             for name in names:
@@ -418,9 +416,9 @@ class _JobRun:
         return ArtifactEntry(name=name, kind=artifact_kind(name), key=key, size=size, sha256=digest, view_id=view_id)
 
     def _store_view(self, view_id: int, seconds: float) -> None:
-        entries = [self._put(name, view_id) for name in view_file_names(view_id).values()]
-        for preview in sorted((self.out_dir / "previews").glob(f"{view_id:08d}_*")):
-            entries.append(self._put(f"previews/{preview.name}", view_id))
+        entries = [self._put(name, view_id) for name in layout.view_names(view_id)]
+        for preview in sorted((self.out_dir / layout.PREVIEW_DIR).glob(f"{view_id:08d}_*")):
+            entries.append(self._put(f"{layout.PREVIEW_DIR}/{preview.name}", view_id))
         self.store.record_view(
             self.job_id,
             self.worker,

@@ -39,7 +39,7 @@ from mvs.errors import ConfigError, SceneError
 from mvs.geometry import inverse_depth_hypotheses, relative_projection, warp_to_reference
 from mvs.inference import resolve_device
 from mvs.io.cams import Camera, write_cam
-from mvs.io.layout import view_done, view_files
+from mvs.io.layout import VIEW_DIRS, view_done, view_files
 from mvs.io.pfm import write_pfm
 from mvs.params import NUM_DEPTH
 from mvs.scene import DEFAULT_DIVISOR, Scene, prepare_view
@@ -439,7 +439,7 @@ def ncc_reconstruct(
         The ids of the views computed (not the skipped ones).
     """
     out = Path(out_dir)
-    for sub in ("depths", "confidence", "cams"):
+    for sub in VIEW_DIRS:
         (out / sub).mkdir(parents=True, exist_ok=True)
     wanted = sorted(scene.views) if views is None else list(views)
     if skip_existing:

@@ -29,14 +29,11 @@ from PIL import Image
 from mvs.errors import SceneError
 from mvs.fusion.dynamic import FusionParams
 from mvs.fusion.fuse import ViewFusionStats, fuse_views
-from mvs.io.cams import Camera, read_cam
-from mvs.io.images import image_size, read_image
-from mvs.io.layout import view_files
+from mvs.io.images import read_image
+from mvs.io.layout import POINTS_FILE, depth_camera, view_files
 from mvs.io.pfm import read_pfm
 from mvs.io.ply import write_ply
 from mvs.scene import Scene
-
-POINTS_FILE = "points.ply"
 
 
 @dataclass(frozen=True)
@@ -66,26 +63,6 @@ def _read_map(path: Path, what: str) -> np.ndarray:
     if data.ndim != 2:
         raise SceneError(f"{path}: {what} must be a one-channel PFM (Pf), got shape {data.shape}")
     return data
-
-
-def depth_camera(scene: Scene, depth_dir: Path, view_id: int, size: tuple[int, int]) -> Camera:
-    """The camera of a view at its depth map's resolution.
-
-    Args:
-        scene: the scene.
-        depth_dir: the depth folder.
-        view_id: the view.
-        size: (H, W) of its depth map.
-
-    Returns:
-        ``depth_dir/cams/{id:08d}_cam.txt`` when it exists, else the scene camera scaled to ``size``.
-    """
-    cam_path = view_files(depth_dir, view_id)[2]
-    if cam_path.is_file():
-        return read_cam(cam_path)
-    view = scene.view(view_id)
-    width, height = view.image_size or image_size(view.image_path)
-    return view.camera.scaled(size[1] / width, size[0] / height)
 
 
 class _Lazy(Sequence):

@@ -1,21 +1,20 @@
 """Depth errors of a reconstruction's depth maps against the scene's ground-truth depth.
 
-The figures and their definitions are those of :mod:`mvs.evaluation` (relative mean absolute error, shares
-within 1 %, 2 %, 5 %, coverage; a missing prediction costs a relative error of 1), so ``metrics.json`` and
-``nr2 evaluate`` report the same numbers for the same depth maps. The comparison is made at the depth map's
-resolution, the ground truth resampled to it by nearest neighbour through the cameras, over the pixels with
-a valid ground truth (> 0).
+The figures and their definitions are those of :mod:`mvs.metrics.scores` (relative mean absolute error,
+shares within 1 %, 2 %, 5 %, coverage; a missing prediction costs a relative error of 1), which
+:mod:`mvs.evaluation` uses too, so ``metrics.json`` and ``nr2 evaluate`` report the same numbers for the
+same depth maps. The comparison is made at the depth map's resolution, the ground truth resampled to it by
+nearest neighbour through the cameras, over the pixels with a valid ground truth (> 0).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from mvs.evaluation import DepthScores, depth_scores, resample_gt
-from mvs.fusion.scene_fusion import depth_camera
 from mvs.io.images import image_size
-from mvs.io.layout import view_files
+from mvs.io.layout import depth_camera, view_files
 from mvs.io.pfm import read_pfm
+from mvs.metrics.scores import DepthScores, depth_scores, resample_gt
 from mvs.scene import Scene
 
 

@@ -10,6 +10,7 @@ import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -21,15 +22,15 @@ from api_schemas.metrics import (
     SceneMetrics,
     ViewMetrics,
 )
-from mvs.evaluation import DepthScores
-from mvs.fusion.scene_fusion import POINTS_FILE, FusionReport
-from mvs.io.layout import view_files
+from mvs.io.layout import METRICS_FILE, POINTS_FILE, view_files
 from mvs.io.ply import read_ply
 from mvs.metrics.depth import view_depth_scores
 from mvs.metrics.points import PointMetricParams, point_errors
+from mvs.metrics.scores import DepthScores
 from mvs.scene import Scene
 
-METRICS_FILE = "metrics.json"
+if TYPE_CHECKING:  # metrics read fusion's report; they do not import fusion
+    from mvs.fusion.scene_fusion import FusionReport
 
 
 def _depth_model(scores: DepthScores) -> DepthMetrics:

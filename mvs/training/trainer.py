@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from mvs.errors import ConfigError
-from mvs.evaluation import DepthScores, depth_scores
 from mvs.inference import autocast, index_to_depth, resolve_device, resolve_precision, sweep_hypotheses
+from mvs.metrics.scores import DepthScores, depth_scores
 from mvs.model.checkpoint import migrate_optimizer_state, migrate_state_dict, save_checkpoint
 from mvs.model.features import standardize_images
 from mvs.model.loss import depth_cross_entropy, depth_to_bin

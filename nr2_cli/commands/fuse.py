@@ -9,7 +9,8 @@ import typer
 
 from api_schemas.metrics import ReconstructionMetrics
 from mvs.fusion import FusionParams, FusionReport, fuse_depth_dir
-from mvs.metrics import METRICS_FILE, PointMetricParams, compute_metrics
+from mvs.io.layout import METRICS_FILE
+from mvs.metrics import PointMetricParams, compute_metrics
 from mvs.scene import load_scene
 from nr2_cli.output import emit_json, info, result
 
