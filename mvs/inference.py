@@ -8,7 +8,6 @@ the number of planes D. Image features are computed once per view and reused for
 
 from __future__ import annotations
 
-import contextlib
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -18,6 +17,7 @@ import torch
 
 from mvs import params
 from mvs.check import check_shape
+from mvs.device import resolve_device
 from mvs.errors import ConfigError
 from mvs.geometry import inverse_depth_hypotheses, relative_projection
 from mvs.io.cams import Camera
@@ -25,6 +25,7 @@ from mvs.model.config import SWEEPS
 from mvs.model.fast_sweep import FastSweep, Sections
 from mvs.model.features import standardize_images
 from mvs.model.nr2net import NR2Net
+from mvs.model.precision import autocast, resolve_precision
 
 ENGINES = ("fast", "reference")
 
@@ -146,48 +147,6 @@ def index_to_depth(index: torch.Tensor, depths: torch.Tensor) -> torch.Tensor:
     inv_last = (1.0 / depths[:, -1].double()).view(-1, 1, 1)
     inv = inv_first + index.double().clamp(0, D - 1) * (inv_last - inv_first) / (D - 1)
     return (1.0 / inv).to(torch.float32)
-
-
-def resolve_device(device: str) -> torch.device:
-    """"auto" -> cuda when available, else cpu."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(device)
-    except RuntimeError as exc:
-        raise ConfigError(f"unknown device {device!r}") from exc
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"device {device!r} requested but CUDA is not available")
-    return dev
-
-
-def cpu_has_bf16() -> bool:
-    """True when this CPU runs bf16 natively (AVX512-BF16 or AMX), where bf16 autocast pays off."""
-    try:
-        flags = open("/proc/cpuinfo").read()
-    except OSError:
-        return False
-    return "avx512_bf16" in flags or "amx_bf16" in flags
-
-
-def resolve_precision(precision: str, device: torch.device) -> str:
-    """"auto" -> bf16 on CPUs with native bf16 and on CUDA with bf16 support, else fp16 on CUDA, else fp32."""
-    params.PRECISION.check("precision", precision)
-    if precision != "auto":
-        if precision == "fp16" and device.type == "cpu":
-            raise ConfigError("precision fp16 is for CUDA; use bf16 on the CPU")
-        return precision
-    if device.type == "cuda":
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
-    return "bf16" if cpu_has_bf16() else "fp32"
-
-
-def autocast(device: torch.device, precision: str) -> contextlib.AbstractContextManager:
-    """The autocast context for a resolved precision ("fp32" disables it)."""
-    if precision == "fp32":
-        return contextlib.nullcontext()
-    dtype = torch.bfloat16 if precision == "bf16" else torch.float16
-    return torch.autocast(device_type=device.type, dtype=dtype)
 
 
 @dataclass(frozen=True)

@@ -202,7 +202,7 @@ def test_find_scenes(tmp_path):
 @pytest.fixture
 def tiny_checkpoint(tmp_path):
     torch.manual_seed(0)
-    cfg = NR2Config(feature_channels=8, lstm_hidden=(8, 8, 8, 8, 8), attention_channels=8, block_size=4)
+    cfg = NR2Config(feature_channels=8, lstm_hidden=(8, 8, 8, 8, 8), block_size=4)
     path = tmp_path / "tiny.pt"
     save_checkpoint(path, build_model(cfg))
     return path

@@ -19,11 +19,11 @@ from fusion_scenes import (
     write_ring_scene,
 )
 
+from mvs.device import resolve_device
 from mvs.errors import ConfigError, SceneError, ShapeError
 from mvs.fusion import FusionParams, epsilon, eta, fuse_depth_dir, fuse_views, select_pixels, tau
 from mvs.fusion.cloud import oriented_normals, voxel_downsample
 from mvs.fusion.consistency import reprojection_errors, source_stack
-from mvs.fusion.fuse import resolve_device
 from mvs.geometry import relative_projection
 from mvs.io.cams import Camera, write_cam
 from mvs.io.pfm import read_pfm, write_pfm

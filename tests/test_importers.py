@@ -23,8 +23,8 @@ from mvs.errors import CameraError, ConfigError, SceneError
 from mvs.importers import colmap, depth_range, projection_sets, strecha
 from mvs.importers.calibrated_image import CalibratedImage
 from mvs.importers.proxy_points import box_samples, frustum_samples
-from mvs.importers.scene_writer import ImportOptions, resized_intrinsics, resized_size
-from mvs.io.cams import read_cam
+from mvs.importers.scene_writer import ImportOptions, resized_size
+from mvs.io.cams import read_cam, scale_intrinsics
 from mvs.io.pair import read_pair
 from mvs.scene import load_scene
 from nr2_cli.app import build_app
@@ -297,7 +297,7 @@ def test_max_dim_downscales_images_and_keeps_cameras_consistent(workspace, tmp_p
 
 def test_resized_intrinsics_keep_the_image_centre() -> None:
     K = np.array([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])  # centre of a 64x48 image
-    out = resized_intrinsics(K, 0.5, 0.5)
+    out = scale_intrinsics(K, 0.5, 0.5)
     np.testing.assert_allclose(out, [[50, 0, 15.5], [0, 50, 11.5], [0, 0, 1]])  # centre of 32x24
     assert resized_size(3072, 2048, 1024) == (1024, 683)
     assert resized_size(640, 480, None) == (640, 480)

@@ -246,3 +246,36 @@ def test_estimator_sweep_defaults_to_the_model_config() -> None:
     est = DepthEstimator(model, InferenceOptions(num_depth=5, precision="fp32", device="cpu", sweep="forward"))
     est.add_view(0, np.zeros((16, 24, 3), dtype=np.uint8), _camera(0.0))
     assert est.hypotheses(0)[0, 0].item() == pytest.approx(1.0)
+
+
+def test_configs_with_removed_fields_load() -> None:
+    """Checkpoints written before num_depth and attention_channels were removed keep loading."""
+    old = {**TINY.to_dict(), "num_depth": 192, "attention_channels": TINY.lstm_hidden[TINY.non_local_cell]}
+    for name in ("feature_stem_channels", "feature_dilations", "view_weight_hidden", "view_weight_channels_per_group"):
+        old.pop(name)  # fields added since: their defaults are the values the network had before
+    assert NR2Config.from_dict(old) == TINY
+    with pytest.raises(ConfigError, match="attention_channels=5 .* lstm_hidden"):
+        NR2Config.from_dict({**old, "attention_channels": 5})
+    assert not {"num_depth", "attention_channels"} & set(NR2Config().to_dict())
+
+
+def test_the_network_is_composed_of_parts_built_from_the_config() -> None:
+    cfg = NR2Config(block_size=6, non_local_cell=2, feature_channels=8, lstm_hidden=(8, 8, 4, 8, 8),
+                    feature_stem_channels=4, feature_dilations=(1, 2, 3), view_weight_hidden=6,
+                    view_weight_channels_per_group=3)
+    model = build_model(cfg)
+    assert model.features.out_channels == 8 and model.features.stem[0][0].out_channels == 4
+    assert [model.features.stem[2][0].dilation[0], model.features.branch_b[0][0].dilation[0],
+            model.features.branch_c[0][0].dilation[0]] == [1, 2, 3]
+    assert model.view_weight.conv_in.out_channels == 6 and model.view_weight.norm_in.num_groups == 2
+    assert model.attention.out_channels == model.regularizer.block_state_channels == 4
+    assert model.attention.scale == model.regularizer.block_state_scale == 4 and model.attention.samples == 3
+    images, T, depths = _inputs(D=7)
+    assert model(images, T, depths).shape == (1, 7, 16, 24)
+    baseline = build_model(dataclasses.replace(cfg, non_local=False))
+    assert baseline.attention is None and baseline.regularizer.block_state_channels == 0
+    with pytest.raises(ConfigError, match="non-local"):
+        type(model)(cfg, model.features, model.view_weight, model.regularizer, None)
+    with pytest.raises(ConfigError, match="block size"):
+        type(model)(dataclasses.replace(cfg, block_size=4), model.features, model.view_weight, model.regularizer,
+                    model.attention)

@@ -35,9 +35,9 @@ import torch
 import torch.nn.functional as F
 
 from mvs.check import check_shape, require
+from mvs.device import resolve_device
 from mvs.errors import ConfigError, SceneError
 from mvs.geometry import inverse_depth_hypotheses, relative_projection, warp_to_reference
-from mvs.inference import resolve_device
 from mvs.io.cams import Camera, write_cam
 from mvs.io.layout import VIEW_DIRS, view_done, view_files
 from mvs.io.pfm import write_pfm

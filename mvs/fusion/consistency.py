@@ -42,9 +42,10 @@ def source_stack(src_depths: torch.Tensor) -> torch.Tensor:
     return torch.stack([depth, valid.to(src_depths.dtype)], dim=1)
 
 
-def _apply(P: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
-    """(S, 4, 4) pixel-depth transforms applied to (S, 3, N) or shared (3, N) pixel-depth points -> (S, 3, N)."""
-    return P[:, :3, :3] @ xyz + P[:, :3, 3:4]
+def _apply(b_P_a: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
+    """(S, 4, 4) pixel-depth transforms a -> b applied to (S, 3, N) or shared (3, N) pixel-depth points of a
+    -> (S, 3, N) pixel-depth points of b."""
+    return b_P_a[:, :3, :3] @ xyz + b_P_a[:, :3, 3:4]
 
 
 def reprojection_errors(

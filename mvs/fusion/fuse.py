@@ -16,7 +16,8 @@ import numpy as np
 import torch
 
 from mvs.check import check_shape, require
-from mvs.errors import ConfigError, SceneError, ShapeError
+from mvs.device import resolve_device
+from mvs.errors import SceneError, ShapeError
 from mvs.fusion.cloud import oriented_normals, voxel_downsample
 from mvs.fusion.consistency import reprojection_errors, source_stack
 from mvs.fusion.dynamic import FusionParams, select_pixels
@@ -72,26 +73,6 @@ class FusedCloud:
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
-
-
-def resolve_device(name: str) -> torch.device:
-    """``"auto"`` -> CUDA when available else CPU; any other name is passed to ``torch.device``.
-
-    Raises:
-        ConfigError: an unknown device name, or CUDA asked for where there is none.
-    """
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except (RuntimeError, ValueError) as exc:
-        raise ConfigError(f"fusion device {name!r} is not a torch device ({exc})") from exc
-    require(
-        device.type != "cuda" or torch.cuda.is_available(),
-        ConfigError,
-        f"fusion device {name!r} asked for, but CUDA is not available on this machine",
-    )
-    return device
 
 
 def _check_pairs(pairs: Sequence[Sequence[int]], num_views: int) -> None:
@@ -210,7 +191,7 @@ def fuse_views(
         )
     require(len(cameras) == num_views, SceneError, f"cameras: expected {num_views}, got {len(cameras)}")
     _check_pairs(pairs, num_views)
-    device = resolve_device(params.device)
+    device = resolve_device(params.device, "fusion device")
     depths = depths.float()
 
     points, colours, view_index, stats = [], [], [], []

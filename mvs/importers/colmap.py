@@ -26,7 +26,7 @@ import numpy as np
 
 from mvs.errors import CameraError, SceneError
 from mvs.importers.calibrated_image import CalibratedImage, check_image_size, rigid_transform
-from mvs.importers.scene_writer import ImportOptions, ImportResult, SceneGeometry, write_scene
+from mvs.importers.scene_writer import ImportOptions, ImportResult, SceneGeometry, write_imported_scene
 
 MAX_DISTORTION_PX = 0.1
 """Largest pixel displacement (over the image border) a distortion model may cause to be accepted."""
@@ -627,7 +627,7 @@ def import_colmap(
 
     Raises:
         SceneError, CameraError, ConfigError: as :func:`read_model`, :func:`calibrated_images`
-            and :func:`mvs.importers.scene_writer.write_scene`.
+            and :func:`mvs.importers.scene_writer.write_imported_scene`.
     """
     model_dir, images_dir = find_model(src, image_dir)
     model = read_model(model_dir)
@@ -639,7 +639,7 @@ def import_colmap(
         box_max=None if box is None else box[1],
         depth_range=depth_range,
     )
-    return write_scene(
+    return write_imported_scene(
         images,
         geometry,
         out_dir,

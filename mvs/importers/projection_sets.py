@@ -23,7 +23,7 @@ import numpy as np
 from mvs.check import check_shape
 from mvs.errors import CameraError, SceneError
 from mvs.importers.calibrated_image import CalibratedImage, rigid_transform
-from mvs.importers.scene_writer import ImportOptions, ImportResult, SceneGeometry, write_scene
+from mvs.importers.scene_writer import ImportOptions, ImportResult, SceneGeometry, write_imported_scene
 from mvs.io.images import image_size
 
 _TRIPLE = re.compile(r"\(\s*([-+0-9.eE]+)[\s,]+([-+0-9.eE]+)[\s,]+([-+0-9.eE]+)\s*\)")
@@ -175,7 +175,7 @@ def import_projection_set(
 
     Raises:
         SceneError, CameraError, ConfigError: as :func:`read_projection_set` and
-            :func:`mvs.importers.scene_writer.write_scene`.
+            :func:`mvs.importers.scene_writer.write_imported_scene`.
     """
     set_path = find_projection_set(src)
     images = read_projection_set(set_path, image_dir)
@@ -188,6 +188,6 @@ def import_projection_set(
         box_max=None if box is None else box[1],
         depth_range=depth_range,
     )
-    return write_scene(
+    return write_imported_scene(
         images, geometry, out_dir, options or ImportOptions(), source_format="projection set", source=str(set_path)
     )

@@ -32,9 +32,10 @@ from mvs.errors import CameraError, ConfigError, SceneError
 from mvs.importers import depth_range
 from mvs.importers.calibrated_image import CalibratedImage
 from mvs.importers.proxy_points import box_samples, frustum_samples
-from mvs.io.cams import DEFAULT_NUM_DEPTH, Camera, validate_camera, write_cam
-from mvs.io.pair import PairList, write_pair
-from mvs.scene import CAM_DIR, IMAGE_DIR, PAIR_FILE, load_scene
+from mvs.io.cams import DEFAULT_NUM_DEPTH, Camera, scale_intrinsics, validate_camera
+from mvs.io.pair import PairList
+from mvs.scene import IMAGE_DIR, load_scene
+from mvs.scene_writer import staged_scene
 from mvs.view_selection import pair_scores, visibility
 
 IMPORT_FILE = "import.json"
@@ -232,24 +233,6 @@ def resized_size(width: int, height: int, max_dim: int | None) -> tuple[int, int
     return max(1, round(width * scale)), max(1, round(height * scale))
 
 
-def resized_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    """(3, 3) K for an image resized by (sx, sy), with integer coordinates at pixel centres.
-
-    A pixel centre u maps to ``sx * (u + 0.5) - 0.5``, so rows 0 and 1 of K are scaled and the
-    principal point moves by ``(s - 1) / 2``; (:meth:`mvs.io.cams.Camera.scaled` omits that half-pixel term).
-
-    Args:
-        K: (3, 3) intrinsics of the original image.
-    """
-    check_shape(K, "3 3", "K")
-    out = K.astype(np.float64).copy()
-    out[0] *= sx
-    out[1] *= sy
-    out[0, 2] += 0.5 * (sx - 1.0)
-    out[1, 2] += 0.5 * (sy - 1.0)
-    return out
-
-
 def _write_image(image: CalibratedImage, dst_stem: Path, max_dim: int | None) -> tuple[Path, np.ndarray, int, int]:
     """Copy or convert one image to ``dst_stem.jpg|png``; returns its path, K and size."""
     width, height = resized_size(image.width, image.height, max_dim)
@@ -272,7 +255,7 @@ def _write_image(image: CalibratedImage, dst_stem: Path, max_dim: int | None) ->
         rgb = rgb.resize((width, height), resample=Image.Resampling.LANCZOS)
     save_args = {"quality": JPEG_QUALITY} if ext == "jpg" else {}
     rgb.save(dst, format=_PIL_FORMAT[ext], **save_args)
-    K = resized_intrinsics(image.K, width / image.width, height / image.height)
+    K = scale_intrinsics(image.K, width / image.width, height / image.height)
     return dst, K, width, height
 
 
@@ -295,7 +278,7 @@ def _prepare_destination(out_dir: Path, overwrite: bool) -> None:
         raise SceneError(f"{out_dir}: destination holds an earlier import; pass --force to replace it")
 
 
-def write_scene(
+def write_imported_scene(
     images: Sequence[CalibratedImage],
     geometry: SceneGeometry,
     out_dir: str | os.PathLike,
@@ -332,24 +315,18 @@ def write_scene(
     ranges, depth_source, warnings = _depth_ranges(images, geometry, options)
     pairs = _select_views(images, geometry, ranges, options.num_src)
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    staging = out_dir.parent / f".{out_dir.name}.importing-{os.getpid()}"
-    if staging.exists():
-        shutil.rmtree(staging)
-    (staging / IMAGE_DIR).mkdir(parents=True)
-    (staging / CAM_DIR).mkdir()
-    try:
+    with staged_scene(out_dir, replace="folder") as scene:
         views = []
         for view_id, (image, (dmin, dmax)) in enumerate(zip(images, ranges, strict=True)):
-            dst, K, width, height = _write_image(image, staging / IMAGE_DIR / f"{view_id:08d}", options.max_dim)
+            dst, K, width, height = _write_image(image, scene.image_stem(view_id), options.max_dim)
             camera = Camera(K=K, cam_T_world=image.cam_T_world, depth_min=dmin, depth_max=dmax)
             try:
                 validate_camera(camera, f"{image.name} (view {view_id})")
             except CameraError as exc:
                 raise CameraError(f"{source}: {exc}") from None
-            write_cam(staging / CAM_DIR / f"{view_id:08d}_cam.txt", camera, options.num_depth)
+            scene.write_camera(view_id, camera, options.num_depth)
             views.append(ImportedView(view_id, image.name, f"{IMAGE_DIR}/{dst.name}", width, height, dmin, dmax))
-        write_pair(staging / PAIR_FILE, pairs)
+        scene.write_pairs(pairs)
         result = ImportResult(
             out_dir=out_dir,
             source_format=source_format,
@@ -361,16 +338,6 @@ def write_scene(
             warnings=warnings,
             geometry=geometry,
         )
-        (staging / IMPORT_FILE).write_text(json.dumps(result.to_dict(), indent=2) + "\n")
-        load_scene(staging)
-        if out_dir.exists():
-            trash = out_dir.parent / f".{out_dir.name}.replaced-{os.getpid()}"
-            os.replace(out_dir, trash)
-            os.replace(staging, out_dir)
-            shutil.rmtree(trash)
-        else:
-            os.replace(staging, out_dir)
-    finally:
-        if staging.exists():
-            shutil.rmtree(staging)
+        (scene.root / IMPORT_FILE).write_text(json.dumps(result.to_dict(), indent=2) + "\n")
+        load_scene(scene.root)
     return result

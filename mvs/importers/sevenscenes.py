@@ -27,7 +27,7 @@ from PIL import Image
 from mvs.check import require
 from mvs.errors import CameraError, ConfigError, SceneError
 from mvs.importers.calibrated_image import CalibratedImage, check_image_size
-from mvs.importers.scene_writer import ImportOptions, ImportResult, SceneGeometry, write_scene
+from mvs.importers.scene_writer import ImportOptions, ImportResult, SceneGeometry, write_imported_scene
 from mvs.io.pfm import write_pfm
 from mvs.scene import GT_DEPTH_DIR
 
@@ -185,7 +185,7 @@ def import_7scenes(
     visible = np.stack([_seen_by(K, f.cam_T_world, d, pts) for f, d in zip(frames, depths, strict=True)])
     if options.margin is None:
         options = ImportOptions(**{**options.__dict__, "margin": 0.25})
-    summary = write_scene(images, SceneGeometry(points=pts, visible=visible), out_dir, options,
+    summary = write_imported_scene(images, SceneGeometry(points=pts, visible=visible), out_dir, options,
                           source_format="7scenes", source=str(src))
     gt_dir = out_dir / GT_DEPTH_DIR
     gt_dir.mkdir(exist_ok=True)

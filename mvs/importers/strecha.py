@@ -24,7 +24,7 @@ import numpy as np
 
 from mvs.errors import CameraError, SceneError
 from mvs.importers.calibrated_image import CalibratedImage, check_image_size, rigid_transform
-from mvs.importers.scene_writer import ImportOptions, ImportResult, SceneGeometry, write_scene
+from mvs.importers.scene_writer import ImportOptions, ImportResult, SceneGeometry, write_imported_scene
 
 CAMERA_SUFFIX = ".camera"
 MAX_DISTORTION = 1e-9
@@ -132,7 +132,7 @@ def import_strecha(
 
     Raises:
         SceneError, CameraError, ConfigError: as :func:`read_strecha` and
-            :func:`mvs.importers.scene_writer.write_scene`.
+            :func:`mvs.importers.scene_writer.write_imported_scene`.
     """
     images = read_strecha(src, image_dir)
     geometry = SceneGeometry(
@@ -140,4 +140,6 @@ def import_strecha(
         box_max=None if box is None else box[1],
         depth_range=depth_range,
     )
-    return write_scene(images, geometry, out_dir, options or ImportOptions(), source_format="strecha", source=str(src))
+    return write_imported_scene(
+        images, geometry, out_dir, options or ImportOptions(), source_format="strecha", source=str(src)
+    )

@@ -28,10 +28,31 @@ from pathlib import Path
 
 import numpy as np
 
+from mvs.check import check_shape
 from mvs.errors import CameraError
 
 ORTHONORMAL_TOL = 1e-3
 DEFAULT_NUM_DEPTH = 192
+
+
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """(3, 3) float64 intrinsics for an image resized by (sx, sy): the one rule of the engine and the importers.
+
+    Convention: integer pixel coordinates are pixel centres (OpenCV/MVSNet), so a pixel centre u of the
+    original maps to ``(u + 0.5) * s - 0.5``: focal lengths (and the skew) scale as ``f' = f * s`` and the
+    principal point as ``c' = (c + 0.5) * s - 0.5 = c * s + (s - 1) / 2`` (the half-pixel term included).
+
+    Args:
+        K: (3, 3) intrinsics of the original image.
+    """
+    check_shape(K, "3 3", "K")
+    out = np.array(K, dtype=np.float64)
+    out[0, 0] *= sx
+    out[0, 1] *= sx
+    out[1, 1] *= sy
+    out[0, 2] = (out[0, 2] + 0.5) * sx - 0.5
+    out[1, 2] = (out[1, 2] + 0.5) * sy - 0.5
+    return out
 
 
 @dataclass(frozen=True)
@@ -68,18 +89,8 @@ class Camera:
         return P
 
     def scaled(self, sx: float, sy: float) -> Camera:
-        """The same camera for an image resized by (sx, sy).
-
-        Convention: integer pixel coordinates are pixel centres (OpenCV/MVSNet), so the principal point maps
-        exactly as ``c' = (c + 0.5) * s - 0.5`` and focal lengths as ``f' = f * s``.
-        """
-        K = self.K.copy()
-        K[0, 0] *= sx
-        K[0, 1] *= sx
-        K[1, 1] *= sy
-        K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-        K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
-        return replace(self, K=K)
+        """The same camera for an image resized by (sx, sy) (:func:`scale_intrinsics`)."""
+        return replace(self, K=scale_intrinsics(self.K, sx, sy))
 
     def cropped(self, x0: float, y0: float) -> Camera:
         """The same camera for an image cropped at its top-left corner (x0, y0)."""

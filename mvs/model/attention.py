@@ -8,6 +8,7 @@ from torch import nn
 
 from mvs.check import check_shapes
 from mvs.model.layers import ConvGNReLU, ResidualBlock
+from mvs.model.precision import fp32, like
 
 
 class DepthAttention(nn.Module):
@@ -18,6 +19,13 @@ class DepthAttention(nn.Module):
     average-pools over depth, and maps the result by a convolution and a residual block to F_att.
     The gates G_i, G_f come from a convolution over [F_raw reshaped to (C_raw * s/2) channels, B(t-1)]:
     ``B(t) = G_i * tanh(F_att) + G_f * B(t-1)``.
+
+    Args:
+        raw_channels: C_raw, channels of the cost maps. reg_channels: C_reg, of the regularised features.
+        block_size: s, planes per block (s/2 of them are sampled).
+        state_channels: C_B, channels of F_att and B(t) (those of the non-local cell's hidden state).
+        per_group: channels per GroupNorm group.
+        scale: downscaling of B(t) against the cost maps (that of the non-local cell's resolution).
     """
 
     def __init__(
@@ -26,8 +34,8 @@ class DepthAttention(nn.Module):
         reg_channels: int,
         block_size: int,
         state_channels: int,
-        per_group: int = 8,
-        scale: int = 1,
+        per_group: int,
+        scale: int,
     ) -> None:
         super().__init__()
         self.samples = block_size // 2
@@ -62,6 +70,6 @@ class DepthAttention(nn.Module):
         if block_state is None:
             block_state = torch.zeros_like(att)
         flat_raw = raw.reshape(B, self.raw_channels * S, raw.shape[-2], raw.shape[-1])
-        g = self.gates(torch.cat([flat_raw, block_state.to(flat_raw.dtype)], dim=1)).float()
+        g = fp32(self.gates(torch.cat([flat_raw, like(block_state, flat_raw)], dim=1)))
         g_i, g_f = torch.sigmoid(g).chunk(2, dim=1)
-        return g_i * torch.tanh(att.float()) + g_f * block_state.float()
+        return g_i * torch.tanh(fp32(att)) + g_f * fp32(block_state)  # B(t) in float32 (mvs.model.precision)

@@ -106,8 +106,7 @@ def load_model(
 
     Args:
         path: the checkpoint; None loads the shipped one.
-        expected: if given, the checkpoint's config must equal it (apart from the run-time defaults
-            ``num_depth`` and ``sweep``).
+        expected: if given, the checkpoint's config must equal it (apart from the run-time default ``sweep``).
 
     Returns:
         (model in eval mode, meta).
@@ -123,7 +122,7 @@ def load_model(
         raise CheckpointError(f"{path}: invalid network config in checkpoint: {exc}") from exc
     if expected is not None:
         a, b = cfg.to_dict(), expected.to_dict()
-        diff = {k: (a[k], b[k]) for k in a if k not in ("num_depth", "sweep") and a[k] != b[k]}
+        diff = {k: (a[k], b[k]) for k in a if k != "sweep" and a[k] != b[k]}
         if diff:
             text = ", ".join(f"{k}: checkpoint {v[0]} vs expected {v[1]}" for k, v in diff.items())
             raise CheckpointError(f"{path}: checkpoint config does not match the network ({text})")

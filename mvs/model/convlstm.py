@@ -11,6 +11,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from mvs.model.precision import fp32, like
+
 LSTMState = tuple[torch.Tensor, torch.Tensor]
 """(h, c): hidden state and cell state, each (B, hidden, H, W); c is kept in float32."""
 
@@ -68,15 +70,15 @@ class ConvLSTMCell(nn.Module):
         gates = x_gates[:, : 4 * hd]
         if state is not None:
             gates = gates + self.conv_h(state[0])
-        gates = gates.float()
+        gates = fp32(gates)  # the non-linearities and the cell state in float32 (mvs.model.precision)
         i, f, o, g = torch.split(gates, hd, dim=1)
         i, f, o, g = torch.sigmoid(i), torch.sigmoid(f), torch.sigmoid(o), torch.tanh(g)
         c = i * g if state is None else f * state[1] + i * g
         if self.non_local and block_state is not None:
             attn = x_gates[:, 4 * hd :] + self.conv_a_block(block_state)
-            c = c + torch.sigmoid(attn.float()) * block_state.float()
+            c = c + torch.sigmoid(fp32(attn)) * fp32(block_state)
         h = o * torch.tanh(c)
-        return h.to(x_gates.dtype), c
+        return like(h, x_gates), c
 
     def forward(self, x: torch.Tensor, state: LSTMState | None, block_state: torch.Tensor | None = None) -> LSTMState:
         """:meth:`input_gates` then :meth:`step`."""

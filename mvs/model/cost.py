@@ -12,11 +12,13 @@ from mvs.model.layers import group_norm
 class ViewWeightNet(nn.Module):
     """Pixel-wise visibility weight of one source view from its squared feature difference.
 
-    conv 3x3 C->4 + GN + ReLU, a residual block of two 1x1 convs with GN, conv 1x1 4->1, sigmoid.
+    conv 3x3 C->hidden + GN + ReLU, a residual block of two 1x1 convs with GN, conv 1x1 hidden->1, sigmoid
+    (``hidden``: ``NR2Config.view_weight_hidden``, 4; ``per_group``: ``NR2Config.view_weight_channels_per_group``, 2).
     """
 
-    def __init__(self, in_channels: int = 32, hidden: int = 4, per_group: int = 2) -> None:
+    def __init__(self, in_channels: int, hidden: int, per_group: int) -> None:
         super().__init__()
+        self.in_channels = in_channels
         self.conv_in = nn.Conv2d(in_channels, hidden, 3, padding=1, bias=False)
         self.norm_in = group_norm(hidden, per_group)
         self.res1 = nn.Conv2d(hidden, hidden, 1, bias=False)
@@ -38,19 +40,19 @@ def cost_maps(ref_feat: torch.Tensor, warped: list[torch.Tensor], view_weight: V
 
     Args:
         ref_feat: (B, C, H, W) reference features F_0.
-        warped: N-1 tensors (B, C, P, H, W), source features warped to P depth planes.
+        warped: N-1 tensors (B, C, Db, H, W), source features warped to Db depth planes.
         view_weight: the view-weight network.
 
     Returns:
-        (B, C, P, H, W) cost maps.
+        (B, C, Db, H, W) cost maps.
     """
     total = None
     for i, w_feat in enumerate(warped):
-        sizes = check_shapes([(ref_feat, "B C H W", "ref_feat"), (w_feat, "B C P H W", f"warped[{i}]")])
-        B, C, P, H, W = (sizes[k] for k in "BCPHW")
+        sizes = check_shapes([(ref_feat, "B C H W", "ref_feat"), (w_feat, "B C Db H W", f"warped[{i}]")])
+        B, C, Db, H, W = (sizes[k] for k in ("B", "C", "Db", "H", "W"))
         sq = (w_feat - ref_feat.unsqueeze(2)) ** 2
-        flat = sq.permute(0, 2, 1, 3, 4).reshape(B * P, C, H, W)
-        weight = view_weight(flat).reshape(B, P, 1, H, W).permute(0, 2, 1, 3, 4)
+        flat = sq.permute(0, 2, 1, 3, 4).reshape(B * Db, C, H, W)
+        weight = view_weight(flat).reshape(B, Db, 1, H, W).permute(0, 2, 1, 3, 4)
         term = (1.0 + weight) * sq
         total = term if total is None else total + term
     if total is None:

@@ -8,7 +8,7 @@ logits without gradients, with these changes, none of which alters the maths:
 - all source views of a block are warped by one ``grid_sample`` call (sources folded into the batch),
   and the view-weight network runs once over all sources and planes of the block;
 - tensors are channels-last (NHWC in memory), which the CPU convolution kernels prefer for the small
-  channel counts of the cells, and which makes the warped features of a block a (B N P, C, H, W) batch
+  channel counts of the cells, and which makes the warped features of a block a (B N Db, C, H, W) batch
   without a copy;
 - the gate convolutions of each ConvLSTM cell over ``x`` and ``h`` are one convolution over ``[x, h]``
   (the weights are concatenated once, at construction, from the stored parameters); the first cell's
@@ -16,6 +16,8 @@ logits without gradients, with these changes, none of which alters the maths:
 - the attention gate's block-state term ``W_a,B * B(t-1)`` is computed once per block instead of once
   per plane (B(t-1) only changes at block ends);
 - the pointwise LSTM updates run in place on preallocated state buffers.
+
+Its arithmetic follows the network's one policy (:mod:`mvs.model.precision`): the same parts in float32.
 
 The state_dict of the network is untouched: the fused weights are derived tensors, rebuilt by
 :meth:`FastSweep.refresh` (call it after loading new weights into the same model).
@@ -33,8 +35,10 @@ from torch import nn
 
 from mvs.check import check_shapes
 from mvs.geometry import normalise_uv, pixel_grid
+from mvs.model import precision
 from mvs.model.convlstm import ConvLSTMCell
 from mvs.model.nr2net import NR2Net
+from mvs.model.precision import fp32, like
 
 Sections = Callable[[str], contextlib.AbstractContextManager]
 """A profiling hook: ``sections(name)`` is entered around each named stage of a plane or block."""
@@ -108,7 +112,7 @@ def lstm_pointwise(
         (h, c), each (B, hd, H, W) float32.
     """
     hd = gates.shape[1] // 4
-    gates = gates.float()
+    gates = fp32(gates)
     i, f = torch.sigmoid(gates[:, :hd]), torch.sigmoid(gates[:, hd : 2 * hd])
     o, g = torch.sigmoid(gates[:, 2 * hd : 3 * hd]), torch.tanh(gates[:, 3 * hd :])
     c = i * g if c is None else f * c + i * g
@@ -165,7 +169,7 @@ class _CellState:
             self.h, self.c = fused(gates, self.c, extra)
             return self.h
         hd = gates.shape[1] // 4
-        gates = gates.float()
+        gates = fp32(gates)
         gates[:, : 3 * hd].sigmoid_()
         gates[:, 3 * hd :].tanh_()
         i, f, o, g = gates[:, :hd], gates[:, hd : 2 * hd], gates[:, 2 * hd : 3 * hd], gates[:, 3 * hd :]
@@ -256,55 +260,56 @@ class FastSweep:
         Args:
             src_feats: (B, N, C, Hs, Ws) source features.
             src_P_ref: (B, N, 4, 4) reference -> source transforms.
-            depths: (B, P) the block's plane depths.
+            depths: (B, Db) the block's plane depths.
             size: (H, W) of the references.
 
         Returns:
-            (B, N, C, P, H, W) warped features (NCHW memory); zero outside the sources.
+            (B, N, C, Db, H, W) warped features (NCHW memory); zero outside the sources.
         """
         sizes = check_shapes([(src_feats, "B N C Hs Ws", "src_feats"), (src_P_ref, "B N 4 4", "src_P_ref"),
-                              (depths, "B P", "depths")])
-        B, N, C, P = sizes["B"], sizes["N"], sizes["C"], sizes["P"]
+                              (depths, "B Db", "depths")])
+        B, N, C, Db = sizes["B"], sizes["N"], sizes["C"], sizes["Db"]
         H, W = size
-        with torch.autocast(device_type=src_feats.device.type, enabled=False):  # coordinates need fp32
-            return self._warp_fp32(src_feats, src_P_ref, depths, B, N, C, P, H, W)
+        with precision.geometry_region(src_feats.device.type):  # coordinates need fp32
+            return self._warp_fp32(src_feats, src_P_ref, depths, B, N, C, Db, H, W)
 
-    def _warp_fp32(self, src_feats, src_P_ref, depths, B: int, N: int, C: int, P: int, H: int, W: int):
-        T = src_P_ref.float().reshape(B * N, 4, 4)
+    def _warp_fp32(self, src_feats, src_P_ref, depths, B: int, N: int, C: int, Db: int, H: int, W: int):
+        T = fp32(src_P_ref).reshape(B * N, 4, 4)
         grid = pixel_grid(H, W, src_feats.device, T.dtype)  # (3, HW)
         rot = T[:, :3, :3] @ grid  # (BN, 3, HW)
-        d = depths.float().repeat_interleave(N, dim=0).view(B * N, 1, P, 1)
-        xyz = rot.unsqueeze(2) * d + T[:, :3, 3].view(B * N, 3, 1, 1)  # (BN, 3, P, HW)
+        d = fp32(depths).repeat_interleave(N, dim=0).view(B * N, 1, Db, 1)
+        xyz = rot.unsqueeze(2) * d + T[:, :3, 3].view(B * N, 3, 1, 1)  # (BN, 3, Db, HW)
         z = xyz[:, 2:3]
         valid = z > 1e-6
         uv = torch.where(valid, xyz[:, :2] / z.clamp(min=1e-6), torch.full_like(xyz[:, :2], -1e6))
-        uv = uv.permute(0, 2, 3, 1).reshape(B * N, P * H, W, 2)
+        uv = uv.permute(0, 2, 3, 1).reshape(B * N, Db * H, W, 2)
         grid_n = normalise_uv(uv, src_feats.shape[-2], src_feats.shape[-1])
-        flat = src_feats.float().reshape(B * N, C, *src_feats.shape[-2:]).contiguous()
+        flat = fp32(src_feats).reshape(B * N, C, *src_feats.shape[-2:]).contiguous()
         # NCHW sampling (measured: faster than from NHWC features, which is also slower on smooth grids).
         warped = F.grid_sample(flat, grid_n, mode="bilinear", padding_mode="zeros", align_corners=True)
-        return warped.view(B, N, C, P, H, W)
+        return warped.view(B, N, C, Db, H, W)
 
     def cost(self, ref_feat: torch.Tensor, warped: torch.Tensor, B: int, N: int) -> torch.Tensor:
-        """Negated view-weighted cost maps -C(d) of a block, (B P, C, H, W), from (B, N, C, P, H, W) warped features."""
-        P = warped.shape[3]
+        """Negated view-weighted cost maps -C(d) of a block, (B Db, C, H, W), from (B, N, C, Db, H, W) warped
+        features (negated as in :meth:`NR2Net.sweep`: the regulariser reads -C(d), higher = better match)."""
+        Db = warped.shape[3]
         C, H, W = warped.shape[2], warped.shape[4], warped.shape[5]
-        ref = ref_feat.float().unsqueeze(1)  # (B, 1, C, H, W)
-        # The squared differences go straight into the (B, N, P) batch layout of the view-weight network
+        ref = fp32(ref_feat).unsqueeze(1)  # (B, 1, C, H, W)
+        # The squared differences go straight into the (B, N, Db) batch layout of the view-weight network
         # (channels-last when enabled): the subtraction does the layout change in the same pass.
-        sq = torch.empty(B * N * P, C, H, W, device=warped.device, dtype=torch.float32)
+        sq = torch.empty(B * N * Db, C, H, W, device=warped.device, dtype=precision.STATE_DTYPE)
         sq = self._fmt(sq)
-        sq6 = sq.view(B, N, P, C, H, W) if not self.channels_last else _as6(sq, B, N, P)
+        sq6 = sq.view(B, N, Db, C, H, W) if not self.channels_last else _as6(sq, B, N, Db)
         for n in range(N):
             torch.sub(warped[:, n].transpose(1, 2), ref, out=sq6[:, n])
         sq.square_()
         weight = self._view_weight(sq)  # (BNP, 1, H, W)
-        weight = (weight.view(B, N, P, 1, H, W) if not self.channels_last else _as6(weight, B, N, P)).add_(1.0)
+        weight = (weight.view(B, N, Db, 1, H, W) if not self.channels_last else _as6(weight, B, N, Db)).add_(1.0)
         total = sq6[:, 0].mul(weight[:, 0])
         for n in range(1, N):
             total.addcmul_(sq6[:, n], weight[:, n])
-        total = total.div_(N).neg_()  # (B, P, C, H, W)
-        return total.view(B * P, C, H, W) if not self.channels_last else _as4(total)
+        total = total.div_(N).neg_()  # (B, Db, C, H, W)
+        return total.view(B * Db, C, H, W) if not self.channels_last else _as4(total)
 
     def _view_weight(self, sq: torch.Tensor) -> torch.Tensor:
         """:class:`ViewWeightNet` with its GroupNorms as :func:`group_norm_nhwc` in channels-last."""
@@ -345,17 +350,17 @@ class FastSweep:
         att = model.attention
         nl = reg.non_local_cell
         s = self.cfg.block_size
-        ref_feat = self._fmt(ref_feat.float())
-        states = [_CellState() for _ in range(5)]
+        ref_feat = self._fmt(fp32(ref_feat))
+        states = [_CellState() for _ in reg.cells]
         block_state: torch.Tensor | None = None
         for start in range(0, D, s):
             block = depths[:, start : start + s]
-            P = block.shape[1]
+            Db = block.shape[1]
             # Warp and cost maps in chunks of planes whose warped features fit in ``chunk_bytes``,
-            # written into one (B, P, C, H, W) buffer of the block (per-plane work: chunking is exact).
-            chunk = max(1, min(P, self.chunk_bytes // max(1, B * N * C * H * W * 4)))
+            # written into one (B, Db, C, H, W) buffer of the block (per-plane work: chunking is exact).
+            chunk = max(1, min(Db, self.chunk_bytes // max(1, B * N * C * H * W * 4)))
             x = None
-            for c0 in range(0, P, chunk):
+            for c0 in range(0, Db, chunk):
                 planes = block[:, c0 : c0 + chunk]
                 if self._warp_cost is not None:
                     with sections("warping + cost map (compiled)"):
@@ -367,33 +372,33 @@ class FastSweep:
                         part = self.cost(ref_feat, warped, B, N)  # (B p, C, H, W)
                         del warped
                 with sections("cost map + view weights"):
-                    if chunk >= P:
+                    if chunk >= Db:
                         x = part
                     else:
                         if x is None:
-                            x = self._fmt(part.new_empty(B * P, C, H, W))
+                            x = self._fmt(part.new_empty(B * Db, C, H, W))
                         p = part.shape[0] // B
-                        xs = x.view(B, P, C, H, W) if not self.channels_last else _as5(x, B, P)
+                        xs = x.view(B, Db, C, H, W) if not self.channels_last else _as5(x, B, Db)
                         ps = part.view(B, p, C, H, W) if not self.channels_last else _as5(part, B, p)
                         xs[:, c0 : c0 + p].copy_(ps)
             with sections("cell 0 input gates (per block)"):
                 x0 = self.cells[0].input_gates(x)
                 G = x0.shape[1]
-                x0 = x0.view(B, P, G, H, W) if not self.channels_last else _as5(x0, B, P)
+                x0 = x0.view(B, Db, G, H, W) if not self.channels_last else _as5(x0, B, Db)
                 a_block = None
                 if block_state is not None and self.cells[nl].cell.non_local:
                     fc = self.cells[nl]
-                    a_block = F.conv2d(self._fmt(block_state.to(x0.dtype)), fc.w_ab, padding=fc.pad)
+                    a_block = F.conv2d(self._fmt(like(block_state, x0)), fc.w_ab, padding=fc.pad)
             regs = []
-            for p in range(P):
+            for p in range(Db):
                 logit, h_last = self._step(x0[:, p], states, block_state, a_block, sections)
                 if p % 2 == 0:
                     regs.append(h_last)
                 yield start + p, logit
             if att is not None:
                 with sections("depth attention"):
-                    xs = x.view(B, P, C, H, W) if not self.channels_last else _as5(x, B, P)
-                    block_state = self._attention([xs[:, q] for q in range(0, P, 2)], regs, block_state)
+                    xs = x.view(B, Db, C, H, W) if not self.channels_last else _as5(x, B, Db)
+                    block_state = self._attention([xs[:, q] for q in range(0, Db, 2)], regs, block_state)
 
     def _attention(self, raw: list[torch.Tensor], regs: list[torch.Tensor], block_state: torch.Tensor | None):
         """:class:`DepthAttention` on per-plane maps, without stacking them into a 5-D volume.
@@ -423,14 +428,14 @@ class FastSweep:
             torch.maximum(max_reg, g, out=max_reg)
             sum_raw.add_(r)
             sum_reg.add_(g)
-        pooled = torch.cat([max_raw, max_reg.to(max_raw.dtype), sum_raw.div_(S), sum_reg.div_(S).to(max_raw.dtype)], 1)
+        pooled = torch.cat([max_raw, like(max_reg, max_raw), sum_raw.div_(S), like(sum_reg.div_(S), max_raw)], 1)
         feat = att.att_res(att.att_conv(self._fmt(pooled)))
         if block_state is None:
             block_state = torch.zeros_like(feat)
-        state = self._fmt(block_state.to(raw[0].dtype))
+        state = self._fmt(like(block_state, raw[0]))
         g = F.conv2d(torch.cat([*raw, state], dim=1), self.att_gate_w, att.gates.bias, padding=att.gates.padding)
-        g_i, g_f = torch.sigmoid(g.float()).chunk(2, dim=1)
-        return g_i * torch.tanh(feat.float()) + g_f * block_state.float()
+        g_i, g_f = torch.sigmoid(fp32(g)).chunk(2, dim=1)
+        return g_i * torch.tanh(fp32(feat)) + g_f * fp32(block_state)
 
     def _step(self, x0g, states, block_state, a_block, sections):
         """One plane through the five cells; returns (logit (B, H, W), last hidden state)."""
@@ -445,8 +450,8 @@ class FastSweep:
             if gates_in is None:  # cells other than the first: the attention x part per plane
                 fc = cells[k]
                 gates_in = F.conv2d(x_in, _cl(fc.cell.conv_a_x.weight), fc.cell.conv_a_x.bias, padding=fc.pad)
-            a = torch.sigmoid((gates_in + a_block).float())
-            return a.mul_(block_state.float())
+            a = torch.sigmoid(fp32(gates_in + a_block))
+            return a.mul_(fp32(block_state))
 
         hd0 = cells[0].hidden
         with sections("cell 0"):
@@ -480,7 +485,7 @@ class FastSweep:
                 outs.append(st.update(g, e, self._lstm))
         with sections("U-Net glue (pool, upsample, head)"):
             logit = reg.head(outs[4])
-        return logit[:, 0].float(), outs[4]
+        return fp32(logit[:, 0]), outs[4]
 
 
 def _gn(x: torch.Tensor, norm: nn.GroupNorm) -> torch.Tensor:
@@ -515,19 +520,19 @@ def group_norm_nhwc(x: torch.Tensor, norm: nn.GroupNorm) -> torch.Tensor:
 
 
 def _as4(x: torch.Tensor) -> torch.Tensor:
-    """A channels-last (B, N, P, C, H, W) view (memory b n p h w c) as (B N P, C, H, W) channels-last."""
+    """A channels-last (B, N, Db, C, H, W) view (memory b n p h w c) as (B N Db, C, H, W) channels-last."""
     C, H, W = x.shape[-3:]
     return x.permute(*range(x.dim() - 3), -2, -1, -3).reshape(-1, H, W, C).permute(0, 3, 1, 2)
 
 
-def _as5(x: torch.Tensor, B: int, P: int) -> torch.Tensor:
-    """(B P, C, H, W) channels-last -> (B, P, C, H, W) view."""
+def _as5(x: torch.Tensor, B: int, Db: int) -> torch.Tensor:
+    """(B Db, C, H, W) channels-last -> (B, Db, C, H, W) view."""
     C, H, W = x.shape[1:]
-    return x.permute(0, 2, 3, 1).reshape(B, P, H, W, C).permute(0, 1, 4, 2, 3)
+    return x.permute(0, 2, 3, 1).reshape(B, Db, H, W, C).permute(0, 1, 4, 2, 3)
 
 
-def _as6(x: torch.Tensor, B: int, N: int, P: int) -> torch.Tensor:
-    """(B N P, C, H, W) channels-last -> (B, N, P, C, H, W) view."""
+def _as6(x: torch.Tensor, B: int, N: int, Db: int) -> torch.Tensor:
+    """(B N Db, C, H, W) channels-last -> (B, N, Db, C, H, W) view."""
     C, H, W = x.shape[1:]
-    return x.permute(0, 2, 3, 1).reshape(B, N, P, H, W, C).permute(0, 1, 2, 5, 3, 4)
+    return x.permute(0, 2, 3, 1).reshape(B, N, Db, H, W, C).permute(0, 1, 2, 5, 3, 4)
 

@@ -27,21 +27,28 @@ def standardize_images(images: torch.Tensor) -> torch.Tensor:
 class FeatureNet(nn.Module):
     """Stacked dilated convolutions at full resolution.
 
-    conv0_0 3->16, conv0_1 16->32, conv0_2 32->32 (dilation 2), then three branches (dilation 1;
-    3 then 1; 4 then 1) concatenated and fused 96->32 by a plain convolution.
+    With the defaults (D2HC's): conv0_0 3->16, conv0_1 16->32, conv0_2 32->32 (dilation 2), then three
+    branches (dilation 1; 3 then 1; 4 then 1) concatenated and fused 96->32 by a plain convolution.
+
+    Args:
+        out_channels: C of the features (``NR2Config.feature_channels``).
+        stem_channels: channels of the first convolution (``NR2Config.feature_stem_channels``).
+        dilations: of the stem's last convolution and of the two dilated branches (``NR2Config.feature_dilations``).
+        per_group: channels per GroupNorm group.
     """
 
-    def __init__(self, out_channels: int = 32, per_group: int = 8) -> None:
+    def __init__(self, out_channels: int, stem_channels: int, dilations: tuple[int, int, int], per_group: int) -> None:
         super().__init__()
         c = out_channels
+        d_stem, d_b, d_c = dilations
         self.stem = nn.Sequential(
-            ConvGNReLU(3, 16, per_group),
-            ConvGNReLU(16, c, per_group),
-            ConvGNReLU(c, c, per_group, dilation=2),
+            ConvGNReLU(3, stem_channels, per_group),
+            ConvGNReLU(stem_channels, c, per_group),
+            ConvGNReLU(c, c, per_group, dilation=d_stem),
         )
         self.branch_a = ConvGNReLU(c, c, per_group)
-        self.branch_b = nn.Sequential(ConvGNReLU(c, c, per_group, dilation=3), ConvGNReLU(c, c, per_group))
-        self.branch_c = nn.Sequential(ConvGNReLU(c, c, per_group, dilation=4), ConvGNReLU(c, c, per_group))
+        self.branch_b = nn.Sequential(ConvGNReLU(c, c, per_group, dilation=d_b), ConvGNReLU(c, c, per_group))
+        self.branch_c = nn.Sequential(ConvGNReLU(c, c, per_group, dilation=d_c), ConvGNReLU(c, c, per_group))
         self.fuse = nn.Conv2d(3 * c, c, 3, padding=1)
         self.out_channels = c
 

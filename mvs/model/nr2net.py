@@ -17,34 +17,51 @@ import torch.nn.functional as F
 from torch import nn
 
 from mvs.check import check_shape, check_shapes
+from mvs.errors import ConfigError
 from mvs.geometry import warp_to_reference
+from mvs.model import precision
 from mvs.model.attention import DepthAttention
 from mvs.model.config import NR2Config
 from mvs.model.cost import ViewWeightNet, cost_maps
 from mvs.model.features import FeatureNet
-from mvs.model.regularizer import CELL_SCALES, RecurrentUNet
+from mvs.model.regularizer import RecurrentUNet
 
 
 class NR2Net(nn.Module):
-    """The network. Build it with :func:`build_model`."""
+    """The network, composed of its built parts (:func:`build_model` builds them from a config).
 
-    def __init__(self, cfg: NR2Config) -> None:
+    Args:
+        cfg: the config the parts were built from (saved with the weights; ``block_size`` and ``sweep`` are
+            read at run time).
+        features: the feature extractor, (B, 3, H, W) -> (B, C, H, W), with ``out_channels`` = C.
+        view_weight: the view-weight network of the cost maps, on C channels.
+        regularizer: the recurrent U-Net over C-channel cost maps.
+        attention: the depth attention module, or None for the recurrent "Baseline"; its ``samples`` is
+            ``block_size / 2`` and its state has the regulariser's ``block_state_channels``.
+    """
+
+    def __init__(
+        self,
+        cfg: NR2Config,
+        features: FeatureNet,
+        view_weight: ViewWeightNet,
+        regularizer: RecurrentUNet,
+        attention: DepthAttention | None,
+    ) -> None:
         super().__init__()
+        if view_weight.in_channels != features.out_channels:
+            raise ConfigError(f"view weights read {view_weight.in_channels} channels, "
+                              f"the features have {features.out_channels}")
+        if attention is not None and (attention.samples != cfg.block_size // 2
+                                      or attention.out_channels != regularizer.block_state_channels):
+            raise ConfigError("the depth attention does not fit the block size or the non-local cell")
+        if (attention is None) != (regularizer.block_state_channels == 0):
+            raise ConfigError("a non-local cell needs the depth attention, and the attention a non-local cell")
         self.cfg = cfg
-        per_group = cfg.gn_channels_per_group
-        self.features = FeatureNet(cfg.feature_channels, per_group)
-        self.view_weight = ViewWeightNet(cfg.feature_channels)
-        self.regularizer = RecurrentUNet(cfg)
-        self.attention: DepthAttention | None = None
-        if cfg.non_local:
-            self.attention = DepthAttention(
-                raw_channels=cfg.feature_channels,
-                reg_channels=cfg.lstm_hidden[4],
-                block_size=cfg.block_size,
-                state_channels=cfg.block_state_channels,
-                per_group=per_group,
-                scale=CELL_SCALES[cfg.non_local_cell],
-            )
+        self.features = features
+        self.view_weight = view_weight
+        self.regularizer = regularizer
+        self.attention = attention
 
     def extract_features(self, images: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) standardised images -> (B, C, H, W) features."""
@@ -76,30 +93,30 @@ class NR2Net(nn.Module):
             raise ValueError(f"need >= 1 source view and one transform each, got {len(src_feats)}/{len(src_P_ref)}")
         s = self.cfg.block_size
         cell0 = self.regularizer.first
-        states: list = [None] * 5
+        states = self.regularizer.initial_states()
         block_state: torch.Tensor | None = None
-        device_type = ref_feat.device.type
         for start in range(0, D, s):
             block = depths[:, start : start + s]
-            P = block.shape[1]
-            with torch.autocast(device_type=device_type, enabled=False):
+            Db = block.shape[1]  # planes in this block (s, or fewer in the last one)
+            with precision.geometry_region(ref_feat.device.type):
                 warped = [
-                    warp_to_reference(f.float(), T.float(), block.float(), (H, W))
-                    for f, T in zip(src_feats, src_P_ref, strict=True)
+                    warp_to_reference(precision.fp32(f), precision.fp32(src_P_ref_i), precision.fp32(block), (H, W))
+                    for f, src_P_ref_i in zip(src_feats, src_P_ref, strict=True)
                 ]
-            x = -cost_maps(ref_feat.float(), warped, self.view_weight)  # (B, C, P, H, W)
+            # The regulariser reads -C(d): the higher, the better the match (a logit, as the paper's C_r(d)).
+            x = -cost_maps(precision.fp32(ref_feat), warped, self.view_weight)  # (B, C, Db, H, W)
             del warped
-            x0 = cell0.input_gates(x.permute(0, 2, 1, 3, 4).reshape(B * P, C, H, W))
-            x0 = x0.reshape(B, P, -1, H, W)
+            x0 = cell0.input_gates(x.permute(0, 2, 1, 3, 4).reshape(B * Db, C, H, W))
+            x0 = x0.reshape(B, Db, -1, H, W)
             regs = []
-            for p in range(P):
+            for p in range(Db):
                 logit, states, h_last = self.regularizer.step(x0[:, p], states, block_state)
                 if p % 2 == 0:
                     regs.append(h_last)
                 yield start + p, logit[:, 0]
             if self.attention is not None:
                 raw = x[:, :, 0::2]
-                reg = torch.stack(regs, dim=2).to(raw.dtype)
+                reg = precision.like(torch.stack(regs, dim=2), raw)
                 missing = self.attention.samples - raw.shape[2]
                 if missing > 0:  # the last, partial block: zero planes stand for the absent ones
                     raw = F.pad(raw, (0, 0, 0, 0, 0, missing))
@@ -128,5 +145,25 @@ class NR2Net(nn.Module):
 
 
 def build_model(cfg: NR2Config) -> NR2Net:
-    """The network for a config, with freshly initialised weights."""
-    return NR2Net(cfg)
+    """The network for a config, with freshly initialised weights: every part built from the config's fields.
+
+    The parts are built in this order (features, view weights, regulariser, attention), which is the order
+    of the state_dict and of the random initialisation.
+    """
+    per_group = cfg.gn_channels_per_group
+    features = FeatureNet(cfg.feature_channels, cfg.feature_stem_channels, cfg.feature_dilations, per_group)
+    view_weight = ViewWeightNet(features.out_channels, cfg.view_weight_hidden, cfg.view_weight_channels_per_group)
+    regularizer = RecurrentUNet(
+        features.out_channels, cfg.lstm_hidden, cfg.non_local_cell if cfg.non_local else None, per_group
+    )
+    attention = None
+    if cfg.non_local:
+        attention = DepthAttention(
+            raw_channels=features.out_channels,
+            reg_channels=regularizer.out_channels,
+            block_size=cfg.block_size,
+            state_channels=regularizer.block_state_channels,
+            per_group=per_group,
+            scale=regularizer.block_state_scale,
+        )
+    return NR2Net(cfg, features, view_weight, regularizer, attention)

@@ -15,7 +15,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mvs.model.config import NR2Config
 from mvs.model.convlstm import ConvLSTMCell, LSTMState
 from mvs.model.layers import group_norm
 
@@ -35,25 +34,50 @@ class Upsample(nn.Sequential):
 
 
 class RecurrentUNet(nn.Module):
-    """Five ConvLSTM cells in a U-Net; one of them is non-local when ``cfg.non_local``."""
+    """Five ConvLSTM cells in a U-Net; one of them is non-local when ``non_local_cell`` is given.
 
-    def __init__(self, cfg: NR2Config) -> None:
+    Args:
+        in_channels: channels of the cost maps (the features').
+        hidden: hidden channels of the five cells (``NR2Config.lstm_hidden``).
+        non_local_cell: index of the cell that receives the block state B(t-1), or None (no attention).
+        per_group: channels per GroupNorm group of the upsampling layers.
+    """
+
+    def __init__(
+        self, in_channels: int, hidden: tuple[int, int, int, int, int], non_local_cell: int | None, per_group: int
+    ) -> None:
         super().__init__()
-        h = cfg.lstm_hidden
-        inputs = (cfg.feature_channels, h[0], h[1], h[2] + h[1], h[3] + h[0])
-        nl = cfg.non_local_cell if cfg.non_local else -1
+        h = hidden
+        inputs = (in_channels, h[0], h[1], h[2] + h[1], h[3] + h[0])
+        nl = -1 if non_local_cell is None else non_local_cell
         self.cells = nn.ModuleList(
-            ConvLSTMCell(inputs[k], h[k], block_channels=h[k] if k == nl else 0) for k in range(5)
+            ConvLSTMCell(inputs[k], h[k], block_channels=h[k] if k == nl else 0) for k in range(len(CELL_SCALES))
         )
-        self.up1 = Upsample(h[2], cfg.gn_channels_per_group)
-        self.up2 = Upsample(h[3], cfg.gn_channels_per_group)
+        self.up1 = Upsample(h[2], per_group)
+        self.up2 = Upsample(h[3], per_group)
         self.head = nn.Conv2d(h[4], 1, 3, padding=1, bias=False)  # no bias: see the module docstring
         self.non_local_cell = nl
+        self.out_channels = h[4]
+        """Channels of the regularised features (the last cell's hidden state)."""
 
     @property
     def first(self) -> ConvLSTMCell:
         """The full-resolution cell that reads the cost map (its input gates can be batched over planes)."""
         return self.cells[0]
+
+    @property
+    def block_state_channels(self) -> int:
+        """Channels of B(t): the hidden channels of the non-local cell (0 without one)."""
+        return self.cells[self.non_local_cell].hidden if self.non_local_cell >= 0 else 0
+
+    @property
+    def block_state_scale(self) -> int:
+        """Downscaling of B(t) against the cost maps: that of the non-local cell's resolution (1 without one)."""
+        return CELL_SCALES[self.non_local_cell] if self.non_local_cell >= 0 else 1
+
+    def initial_states(self) -> list[LSTMState | None]:
+        """The zero state of every cell (None), before the first plane."""
+        return [None] * len(self.cells)
 
     def step(
         self,

@@ -15,7 +15,7 @@ motion), :mod:`~mvs.synth.cameras`, :mod:`~mvs.synth.render`, :mod:`~mvs.synth.s
 """
 
 from mvs.synth.generate import DEFAULT_SIZE, DEFAULT_VIEWS, KINDS, SynthSample, depth_range, generate_sample
-from mvs.synth.scene_writer import generate_scene, write_scene
+from mvs.synth.scene_writer import generate_scene, write_sample
 
 __all__ = [
     "DEFAULT_SIZE",
@@ -25,5 +25,5 @@ __all__ = [
     "depth_range",
     "generate_sample",
     "generate_scene",
-    "write_scene",
+    "write_sample",
 ]

@@ -8,16 +8,14 @@ Layout::
     gt_depths/{id:08d}.pfm         # metric z-depth, 0 where no surface
     gt_points.ply                  # mvs.io.ply.write_ply: float32 x y z + uint8 r g b, visible surface
 
-The folder is assembled next to ``out_dir`` and renamed into place, so a reader never sees half a
-scene (training caches may generate concurrently).
+The folder is assembled next to ``out_dir`` and renamed into place (:func:`mvs.scene_writer.staged_scene`),
+so a reader never sees half a scene (training caches may generate concurrently).
 """
 
 from __future__ import annotations
 
 import io
 import os
-import shutil
-import uuid
 from pathlib import Path
 
 import numpy as np
@@ -25,13 +23,9 @@ from PIL import Image
 
 from mvs.check import require
 from mvs.errors import ConfigError
-from mvs.io.cams import write_cam
-from mvs.io.pair import write_pair
-from mvs.io.pfm import write_pfm
-from mvs.io.ply import write_ply
+from mvs.scene_writer import staged_scene
 from mvs.synth.generate import DEFAULT_SIZE, SynthSample, backproject_pixels, generate_sample
 
-LAYOUT_ENTRIES = ("images", "cams", "gt_depths", "pair.txt", "gt_points.ply")
 POINT_VOXEL_FOOTPRINTS = 1.0  # gt_points keeps one point per voxel of the median pixel footprint
 
 
@@ -63,8 +57,9 @@ def _png_bytes(image: np.ndarray) -> bytes:
     return buffer.getvalue()
 
 
-def write_scene(sample: SynthSample, out_dir: str | os.PathLike, overwrite: bool = False) -> Path:
-    """Write ``sample`` as a scene folder (see the module docstring); returns its path.
+def write_sample(sample: SynthSample, out_dir: str | os.PathLike, overwrite: bool = False) -> Path:
+    """Write ``sample`` as a scene folder (see the module docstring, :func:`mvs.scene_writer.staged_scene`);
+    returns its path.
 
     Args:
         out_dir: the scene folder; must not exist or be empty unless ``overwrite``.
@@ -77,47 +72,26 @@ def write_scene(sample: SynthSample, out_dir: str | os.PathLike, overwrite: bool
     require(not out.exists() or out.is_dir(), ConfigError, f"{out}: exists and is not a directory")
     if out.is_dir() and any(out.iterdir()) and not overwrite:
         raise ConfigError(f"{out}: directory is not empty; choose a new folder or pass overwrite")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    staging = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:8]}"
-    staging.mkdir()
-    try:
-        for sub in ("images", "cams", "gt_depths"):
-            (staging / sub).mkdir()
+    with staged_scene(out, replace="entries") as scene:
         for vid in sample.view_ids:
             if vid in sample.jpeg:
-                (staging / "images" / f"{vid:08d}.jpg").write_bytes(sample.jpeg[vid])
+                scene.write_image(vid, sample.jpeg[vid], "jpg")
             else:
-                (staging / "images" / f"{vid:08d}.png").write_bytes(_png_bytes(sample.images[vid]))
-            write_cam(staging / "cams" / f"{vid:08d}_cam.txt", sample.cameras[vid])
-            write_pfm(staging / "gt_depths" / f"{vid:08d}.pfm", sample.gt_depths[vid])
-        write_pair(staging / "pair.txt", sample.pairs)
-        write_ply(staging / "gt_points.ply", *surface_points(sample))
-        if not out.exists():
-            os.replace(staging, out)
-        elif not any(out.iterdir()):
-            out.rmdir()
-            os.replace(staging, out)
-        else:
-            for name in LAYOUT_ENTRIES:
-                target = out / name
-                if target.is_dir():
-                    shutil.rmtree(target)
-                elif target.exists():
-                    target.unlink()
-                os.replace(staging / name, target)
-    finally:
-        if staging.exists():
-            shutil.rmtree(staging)
+                scene.write_image(vid, _png_bytes(sample.images[vid]), "png")
+            scene.write_camera(vid, sample.cameras[vid])
+            scene.write_gt_depth(vid, sample.gt_depths[vid])
+        scene.write_pairs(sample.pairs)
+        scene.write_gt_points(*surface_points(sample))
     return out
 
 
 def generate_scene(out_dir: str | os.PathLike, seed: int, kind: str = "object", views: int | None = None,
                    size: tuple[int, int] = DEFAULT_SIZE, overwrite: bool = False) -> Path:
-    """Generate a synthetic scene and write it to ``out_dir`` (see :func:`write_scene`).
+    """Generate a synthetic scene and write it to ``out_dir`` (see :func:`write_sample`).
 
     Same arguments, same bytes: every file is a function of (seed, kind, views, size).
 
     Returns:
         ``out_dir`` as a Path.
     """
-    return write_scene(generate_sample(seed, kind, views, size), out_dir, overwrite=overwrite)
+    return write_sample(generate_sample(seed, kind, views, size), out_dir, overwrite=overwrite)

@@ -21,13 +21,15 @@ from typing import Any
 import numpy as np
 import torch
 
+from mvs.device import resolve_device
 from mvs.errors import ConfigError
-from mvs.inference import autocast, index_to_depth, resolve_device, resolve_precision, sweep_hypotheses
+from mvs.inference import index_to_depth, sweep_hypotheses
 from mvs.metrics.scores import DepthScores, depth_scores
 from mvs.model.checkpoint import migrate_optimizer_state, migrate_state_dict, save_checkpoint
 from mvs.model.features import standardize_images
 from mvs.model.loss import depth_cross_entropy, depth_to_bin
 from mvs.model.nr2net import NR2Net, build_model
+from mvs.model.precision import autocast, resolve_precision
 from mvs.synth.photo_textures import PhotoBank
 from mvs.training.config import TrainConfig
 from mvs.training.data import Batch, SceneCache, make_batch

@@ -8,9 +8,9 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
+from mvs.device import resolve_device
 from mvs.errors import ConfigError
 from mvs.evaluation import NCC_LABEL, EvaluationTable, Method, NCCMethod, NetworkMethod, evaluate, find_scenes
-from mvs.inference import resolve_device
 from mvs.params import MAX_DIM, NUM_DEPTH, NUM_SRC
 from nr2_cli import output
 

@@ -91,7 +91,7 @@ def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from mvs.model.nr2net import build_model
 
     torch.manual_seed(0)
-    cfg = NR2Config(feature_channels=8, lstm_hidden=(4, 4, 4, 4, 4), attention_channels=4, gn_channels_per_group=4)
+    cfg = NR2Config(feature_channels=8, lstm_hidden=(4, 4, 4, 4, 4), gn_channels_per_group=4)
     path = tmp_path_factory.mktemp("checkpoint") / "tiny.pt"
     save_checkpoint(path, build_model(cfg), meta={"note": "untrained, tests only"})
     return path
