@@ -33,6 +33,8 @@ from mvs.errors import CameraError
 
 ORTHONORMAL_TOL = 1e-3
 DEFAULT_NUM_DEPTH = 192
+"""The plane count of a depth line in MVSNet's DTU convention (``DEPTH_MIN DEPTH_INTERVAL`` implies 192
+planes): the file format's default, deliberately not the engine's (a run's planes: :data:`mvs.params.NUM_DEPTH`)."""
 
 
 def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:

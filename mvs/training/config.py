@@ -27,7 +27,8 @@ class TrainConfig:
         lr: Adam learning rate (paper: 1e-3); decayed by ``lr_gamma`` every ``lr_decay_every`` steps.
         size: (W, H) of training images (multiples of 8).
         num_views: N, images per sample (reference + N-1 sources).
-        num_depth: D, depth planes per sample, uniform in inverse depth.
+        num_depth: D, depth planes per sample, uniform in inverse depth (deliberately fewer than a reconstruction's
+            :data:`mvs.params.NUM_DEPTH`: training samples are small and the weights do not depend on D).
         scene_views: views rendered per generated scene (samples pick a reference and sources among them).
         kinds: scene kinds, cycled by seed.
         train_seed: first training seed; scene seeds are train_seed + k, k < pool_size.

@@ -223,7 +223,7 @@ def test_job_header_is_not_rebuilt_by_progress(first_job) -> None:
     """A progress update of the same status keeps the header's buttons (a rebuilt Cancel button loses
     a click that lands during the update, and made the cancel test flaky)."""
     heads = first_job["heads"]
-    pairs = [(a, b) for a, b in zip(heads, heads[1:]) if a[0] == b[0]]
+    pairs = [(a, b) for a, b in zip(heads, heads[1:], strict=False) if a[0] == b[0]]
     assert pairs, f"no two progress updates of one status were seen: {heads}"
     rebuilt = [b for a, b in pairs if not b[1]]
     assert not rebuilt, f"the header was rebuilt by progress updates of one status: {heads}"
