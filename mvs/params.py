@@ -103,7 +103,12 @@ VIEWS = Param(None, "Ids of the views to reconstruct (at least 2); null for ever
               min_length=2, max_length=10000)
 NUM_SRC = Param(4, "Source views per reference view.", ge=1, service_le=10)
 FUSION = Param("nr2", "Fusion of the depth maps into one point cloud.", choices=FUSION_MODES)
-PRECISION = Param("auto", "Arithmetic of the network on the worker's device.", choices=PRECISIONS)
+PRECISION = Param(
+    "auto",
+    "Arithmetic of the network on the device that runs it (auto: bf16 where the device runs it natively, "
+    "fp16 on other CUDA devices, else fp32; fp16 is for CUDA only).",
+    choices=PRECISIONS,
+)
 DEVICE = Param("auto", "Torch device: auto (CUDA when available, else the CPU), cpu, cuda, cuda:N.")
 REFINE_RADIUS = Param(1, "Neighbours on each side of the winning plane used by the sub-plane refinement "
                       "(0 disables it).", ge=0)

@@ -417,8 +417,9 @@ class _JobRun:
 
     def _store_view(self, view_id: int, seconds: float) -> None:
         entries = [self._put(name, view_id) for name in layout.view_names(view_id)]
-        for preview in sorted((self.out_dir / layout.PREVIEW_DIR).glob(f"{view_id:08d}_*")):
-            entries.append(self._put(f"{layout.PREVIEW_DIR}/{preview.name}", view_id))
+        for name in sorted(layout.preview_names(view_id)):
+            if (self.out_dir / name).is_file():
+                entries.append(self._put(name, view_id))
         self.store.record_view(
             self.job_id,
             self.worker,
