@@ -14,9 +14,11 @@ from mvs.io.cams import Camera
 from mvs.model import NR2Config, build_model
 from mvs.model.checkpoint import (
     OUTPUT_NEUTRAL_KEYS,
+    SHIPPED_CHECKPOINT,
     load_model,
     migrate_optimizer_state,
     migrate_state_dict,
+    read_checkpoint,
     save_checkpoint,
 )
 from mvs.model.features import standardize_images
@@ -257,6 +259,8 @@ def test_configs_with_removed_fields_load() -> None:
     with pytest.raises(ConfigError, match="attention_channels=5 .* lstm_hidden"):
         NR2Config.from_dict({**old, "attention_channels": 5})
     assert not {"num_depth", "attention_channels"} & set(NR2Config().to_dict())
+    shipped = read_checkpoint(SHIPPED_CHECKPOINT)["config"]  # written with both removed fields
+    assert {"num_depth", "attention_channels"} <= set(shipped) and NR2Config.from_dict(shipped) == NR2Config()
 
 
 def test_the_network_is_composed_of_parts_built_from_the_config() -> None:

@@ -63,11 +63,6 @@ class NR2Config:
         if len(self.feature_dilations) != 3 or any(d < 1 for d in self.feature_dilations):
             raise ConfigError(f"feature_dilations must be three dilations >= 1, got {self.feature_dilations}")
 
-    @property
-    def block_state_channels(self) -> int:
-        """Channels of B(t): those of the hidden state of the non-local cell."""
-        return self.lstm_hidden[self.non_local_cell]
-
     def to_dict(self) -> dict[str, Any]:
         """A JSON-compatible dict (tuples become lists)."""
         d = asdict(self)
