@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -193,3 +195,11 @@ def test_fuse_command_errors(ring, tmp_path):
     res = runner.invoke(build_app(), ["fuse", str(root), str(root), "--out", str(tmp_path), "--fusion", "max"])
     assert isinstance(res.exception, ConfigError) and "'max'" in str(res.exception)
     assert classify(res.exception) == (EXIT_CONFIG, "bad configuration")
+
+
+def test_metrics_sit_below_the_harness_and_fusion() -> None:
+    """The scoring primitives and metrics.json import neither the evaluation harness, fusion nor torch."""
+    code = ("import sys, mvs.metrics.report, mvs.metrics.depth, mvs.metrics.scores\n"
+            "print(sorted(m for m in ('mvs.evaluation', 'mvs.fusion', 'mvs.inference', 'torch') if m in sys.modules))")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0 and run.stdout.strip() == "[]", run.stdout + run.stderr
