@@ -3,7 +3,7 @@
 Output layout of ``out_dir`` (the names: :mod:`mvs.io.layout`)::
 
     depths/{id:08d}.pfm        metric depth at the processed resolution
-    confidence/{id:08d}.pfm    max probability
+    confidence/{id:08d}.pfm    confidence in [0, 1] (the rule of ``params.confidence``)
     cams/{id:08d}_cam.txt      the cameras used (K at the processed resolution)
     previews/{id:08d}_depth.png, previews/{id:08d}_confidence.png
     points.ply                 fused coloured point cloud

@@ -54,9 +54,16 @@ class NR2Net(nn.Module):
                               f"the features have {features.out_channels}")
         if attention is not None and (attention.samples != cfg.block_size // 2
                                       or attention.out_channels != regularizer.block_state_channels):
-            raise ConfigError("the depth attention does not fit the block size or the non-local cell")
+            raise ConfigError(
+                f"the depth attention samples {attention.samples} planes into {attention.out_channels} state "
+                f"channels; block size {cfg.block_size} needs {cfg.block_size // 2} and the non-local cell has "
+                f"{regularizer.block_state_channels}"
+            )
         if (attention is None) != (regularizer.block_state_channels == 0):
-            raise ConfigError("a non-local cell needs the depth attention, and the attention a non-local cell")
+            raise ConfigError(
+                f"attention {'absent' if attention is None else 'given'} but the regulariser has "
+                f"{'no' if regularizer.block_state_channels == 0 else 'a'} non-local cell: they go together"
+            )
         self.cfg = cfg
         self.features = features
         self.view_weight = view_weight
