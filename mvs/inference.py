@@ -8,7 +8,6 @@ the number of planes D. Image features are computed once per view and reused for
 
 from __future__ import annotations
 
-import contextlib
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -16,7 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from mvs import params
 from mvs.check import check_shape
+from mvs.device import resolve_device
 from mvs.errors import ConfigError
 from mvs.geometry import inverse_depth_hypotheses, relative_projection
 from mvs.io.cams import Camera
@@ -24,9 +25,8 @@ from mvs.model.config import SWEEPS
 from mvs.model.fast_sweep import FastSweep, Sections
 from mvs.model.features import standardize_images
 from mvs.model.nr2net import NR2Net
+from mvs.model.precision import autocast, resolve_precision
 
-PRECISIONS = ("auto", "fp32", "bf16", "fp16")
-CONFIDENCES = ("max", "mass")
 ENGINES = ("fast", "reference")
 
 
@@ -149,63 +149,17 @@ def index_to_depth(index: torch.Tensor, depths: torch.Tensor) -> torch.Tensor:
     return (1.0 / inv).to(torch.float32)
 
 
-def resolve_device(device: str) -> torch.device:
-    """"auto" -> cuda when available, else cpu."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(device)
-    except RuntimeError as exc:
-        raise ConfigError(f"unknown device {device!r}") from exc
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"device {device!r} requested but CUDA is not available")
-    return dev
-
-
-def cpu_has_bf16() -> bool:
-    """True when this CPU runs bf16 natively (AVX512-BF16 or AMX), where bf16 autocast pays off."""
-    try:
-        flags = open("/proc/cpuinfo").read()
-    except OSError:
-        return False
-    return "avx512_bf16" in flags or "amx_bf16" in flags
-
-
-def resolve_precision(precision: str, device: torch.device) -> str:
-    """"auto" -> bf16 on CPUs with native bf16 and on CUDA with bf16 support, else fp16 on CUDA, else fp32."""
-    if precision not in PRECISIONS:
-        raise ConfigError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-    if precision != "auto":
-        if precision == "fp16" and device.type == "cpu":
-            raise ConfigError("precision fp16 is for CUDA; use bf16 on the CPU")
-        return precision
-    if device.type == "cuda":
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
-    return "bf16" if cpu_has_bf16() else "fp32"
-
-
-def autocast(device: torch.device, precision: str) -> contextlib.AbstractContextManager:
-    """The autocast context for a resolved precision ("fp32" disables it)."""
-    if precision == "fp32":
-        return contextlib.nullcontext()
-    dtype = torch.bfloat16 if precision == "bf16" else torch.float16
-    return torch.autocast(device_type=device.type, dtype=dtype)
-
-
 @dataclass(frozen=True)
 class InferenceOptions:
-    """Test-time settings.
+    """Test-time settings. The fields shared with :class:`mvs.params.ReconstructParams` are the same
+    :class:`mvs.params.Param` (default, range and meaning there); the others are the estimator's own.
+
+    ``confidence`` defaults to ``"max"`` here, deliberately unlike a reconstruction's ``"mass"``: the
+    estimator on its own (``nr2 evaluate``, the tests, the benchmarks) reproduces the paper's rule; a
+    reconstruction passes its own rule (:meth:`of`).
 
     Attributes:
-        num_depth: D, depth planes (paper: 512 at test time).
-        num_src: source views per reference (best first from pair.txt).
-        precision: "auto", "fp32", "bf16" (CPU or CUDA) or "fp16" (CUDA).
-        device: "auto", "cpu", "cuda", "cuda:1", ...
         sweep: "forward" (near to far; the paper at test time), "backward", or None for the model config's.
-        refine_radius: neighbours on each side for the sub-plane refinement (0 disables it).
-        confidence: "max" (the paper's: probability of the winning plane) or "mass" (probability mass of
-            the winner and its ``confidence_radius`` neighbours on each side, as MVSNet).
-        confidence_radius: neighbours on each side counted by ``confidence="mass"``.
         engine: "fast" (:class:`mvs.model.fast_sweep.FastSweep`, the default) or "reference"
             (:meth:`NR2Net.sweep`, the training path); the same maths, equal within float rounding.
         channels_last: NHWC memory format in the fast engine (faster on CPUs; same maths).
@@ -214,35 +168,30 @@ class InferenceOptions:
             eager execution with a warning when it fails).
     """
 
-    num_depth: int = 256
-    num_src: int = 4
-    precision: str = "auto"
-    device: str = "auto"
+    num_depth: int = params.NUM_DEPTH.field()
+    num_src: int = params.NUM_SRC.field()
+    precision: str = params.PRECISION.field()
+    device: str = params.DEVICE.field()
     sweep: str | None = None
-    refine_radius: int = 1
-    confidence: str = "max"
-    confidence_radius: int = 2
+    refine_radius: int = params.REFINE_RADIUS.field()
+    confidence: str = params.CONFIDENCE.field(default="max")  # the paper's rule: see the docstring
+    confidence_radius: int = params.CONFIDENCE_RADIUS.field()
     engine: str = "fast"
     channels_last: bool = True
     compile: bool = False
 
     def __post_init__(self) -> None:
-        if self.num_depth < 2:
-            raise ConfigError(f"num_depth must be >= 2, got {self.num_depth}")
-        if self.num_src < 1:
-            raise ConfigError(f"num_src must be >= 1, got {self.num_src}")
+        params.check_params(self)
         if self.sweep is not None and self.sweep not in SWEEPS:
             raise ConfigError(f"sweep must be one of {SWEEPS}, got {self.sweep!r}")
-        if self.precision not in PRECISIONS:
-            raise ConfigError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
-        if self.confidence not in CONFIDENCES:
-            raise ConfigError(f"confidence must be one of {CONFIDENCES}, got {self.confidence!r}")
-        if self.confidence_radius < 0:
-            raise ConfigError(f"confidence_radius must be >= 0, got {self.confidence_radius}")
-        if self.refine_radius < 0:
-            raise ConfigError(f"refine_radius must be >= 0, got {self.refine_radius}")
         if self.engine not in ENGINES:
             raise ConfigError(f"engine must be one of {ENGINES}, got {self.engine!r}")
+
+    @classmethod
+    def of(cls, reconstruct: params.ReconstructParams, **overrides: object) -> InferenceOptions:
+        """The options of a reconstruction: every field the two share, taken from ``reconstruct``."""
+        shared = params.params_of(cls).keys() & params.params_of(type(reconstruct)).keys()
+        return cls(**{name: getattr(reconstruct, name) for name in sorted(shared)}, **overrides)
 
 
 @dataclass

@@ -18,6 +18,7 @@ from mvs.io.cams import read_cam
 from mvs.io.images import image_size
 from mvs.io.pfm import read_pfm
 from mvs.io.ply import read_ply, write_ply
+from mvs.metrics.scores import resample_gt
 from service.errors import StorageError
 
 DECIMATION_SEED = 0
@@ -120,7 +121,7 @@ def depth_error_map(
     """|depth - ground truth| in scene units at the depth map's pixels; NaN where either is missing.
 
     The ground truth is resampled to the depth map's pixels by nearest neighbour through the cameras,
-    as ``metrics.json`` does (:func:`mvs.evaluation.resample_gt`). An error below 1e-9 is shown as 1e-9
+    as ``metrics.json`` does (:func:`mvs.metrics.scores.resample_gt`). An error below 1e-9 is shown as 1e-9
     (a PNG of the map reserves 0 for "no value").
 
     Args:
@@ -149,10 +150,6 @@ def depth_error_map(
             pred_cam = read_cam(root / "depth_cam.txt")
         except MVSError as exc:
             raise StorageError(str(exc)) from None
-    # Imported here, not at the top: mvs.evaluation imports torch, which the API image (nr2[server]) does
-    # not hold. resample_gt itself is numpy only; issue #12 (point 3) gives it a torch-free home.
-    from mvs.evaluation import resample_gt
-
     gt_here = resample_gt(gt, gt_cam, pred_cam, (depth.shape[1], depth.shape[0]))
     valid = np.isfinite(depth) & (depth > 0) & np.isfinite(gt_here) & (gt_here > 0)
     error = np.full(depth.shape, np.nan, dtype=np.float32)

@@ -150,11 +150,6 @@ def test_nothing_the_client_imports_imports_torch_or_open3d(start: str) -> None:
     assert heavy_reached(start) == []
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the depth-error route imports mvs.evaluation.resample_gt (torch) inside its function, until issue #12 "
-    "point 3 gives the scoring primitives a torch-free module; then import it at the top of service.inspection",
-)
 def test_nothing_the_api_imports_imports_torch_or_open3d() -> None:
     assert heavy_reached("service.api.app") == []
 
