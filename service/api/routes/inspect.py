@@ -12,6 +12,8 @@ from anyio import to_thread
 from fastapi import APIRouter, Path, Query, Request, Response
 
 from api_schemas.jobs import DepthFormat
+from mvs.io import layout
+from mvs.scene import GT_DEPTH_DIR, GT_POINTS_FILE
 from service import jobs
 from service.api.deps import OwnerDep, ServicesDep
 from service.api.downloads import bytes_response, is_cached
@@ -84,10 +86,10 @@ def cloud(
     max_points: Annotated[int, Query(ge=1, le=5_000_000, description="Point budget.")] = 300_000,
 ) -> Response:
     if source == "fused":
-        row = jobs.find_artifact(services, owner, job_id, "points.ply", "point cloud")
+        row = jobs.find_artifact(services, owner, job_id, layout.POINTS_FILE, "point cloud")
         key, sha = row.key, row.sha256
     else:
-        found = _input(services, owner, job_id, "gt_points.ply")
+        found = _input(services, owner, job_id, GT_POINTS_FILE)
         key, sha = found.key, found.sha256
     etag = f'"{sha}.{max_points}"'
     if is_cached(request, etag):
@@ -139,15 +141,16 @@ async def cameras(job_id: str, services: ServicesDep, owner: OwnerDep) -> Respon
 
 def _error_map(services: Services, owner: str, job_id: str, view_id: int) -> tuple[np.ndarray, str]:
     depth = jobs.find_artifact(services, owner, job_id, jobs.view_artifact_name("depth", view_id), "depth map")
-    cam = jobs.find_artifact(services, owner, job_id, f"cams/{view_id:08d}_cam.txt", "camera")
+    names = layout.view_names(view_id)  # the scene's cameras and the job's outputs share these names
+    cam = jobs.find_artifact(services, owner, job_id, names.cam, "camera")
     stem = f"{view_id:08d}"
     files = {f.path: f for f in services.store.files(job_id)}
-    gt = files.get(f"gt_depths/{stem}.pfm")
+    gt = files.get(f"{GT_DEPTH_DIR}/{stem}.pfm")
     if gt is None:
         raise NotFound(f"job {job_id}: the scene has no ground-truth depth of view {view_id}", job_id=job_id)
     images = [f for p, f in files.items() if p.startswith("images/") and PurePosixPath(p).stem == stem]
     image = images[0] if images else None
-    scene_cam = files.get(f"cams/{stem}_cam.txt")
+    scene_cam = files.get(names.cam)
     if image is None or scene_cam is None:
         raise NotFound(f"job {job_id}: view {view_id} is not in the input scene", job_id=job_id)
 

@@ -9,6 +9,7 @@ from pydantic import ValidationError
 
 from api_schemas.jobs import ArtifactList, DepthFormat, LogPage
 from api_schemas.metrics import ReconstructionMetrics
+from mvs.io import layout
 from service import jobs
 from service.api.deps import OwnerDep, ServicesDep
 from service.api.downloads import artifact_response, bytes_response, is_cached
@@ -44,7 +45,7 @@ DOWNLOAD_RESPONSES = {
     responses=DOWNLOAD_RESPONSES | {200: BINARY | {"description": "The cloud as binary little-endian PLY."}},
 )
 def pointcloud(job_id: str, request: Request, services: ServicesDep, owner: OwnerDep) -> Response:
-    artifact = jobs.find_artifact(services, owner, job_id, "points.ply", "point cloud")
+    artifact = jobs.find_artifact(services, owner, job_id, layout.POINTS_FILE, "point cloud")
     return artifact_response(request, services, artifact, "application/octet-stream", f"{job_id}.ply")
 
 
@@ -104,7 +105,7 @@ def confidence(
 
 @router.get("/metrics", response_model=ReconstructionMetrics, summary="What the reconstruction measured")
 def metrics(job_id: str, services: ServicesDep, owner: OwnerDep) -> ReconstructionMetrics:
-    artifact = jobs.find_artifact(services, owner, job_id, "metrics.json", "metrics")
+    artifact = jobs.find_artifact(services, owner, job_id, layout.METRICS_FILE, "metrics")
     data = jobs.read_artifact(services, artifact)
     try:
         return ReconstructionMetrics.model_validate_json(data)
