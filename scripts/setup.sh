@@ -15,6 +15,10 @@ PY=${PYTHON:-python3}
 # Pinned torch first: the CPU build; any other request pulls a multi-GB CUDA build.
 .venv/bin/pip install -q torch==2.13.0
 .venv/bin/pip install -q -e '.[dev,sfm]'
+# The depth sweep's fused CPU kernels (C++, about a minute once per machine; without a compiler the engine
+# uses the PyTorch ops, a little slower): compiled now so that no first job or test waits for them.
+.venv/bin/python -m mvs.model.cpu_kernels \
+    || echo "setup: NOTE: the fused CPU kernels were not built (g++ and ninja needed): the engine uses the PyTorch ops" >&2
 
 # The web dashboard: front-end packages from the npm registry (service/web/package-lock.json) and a Vite
 # build into service/dashboard/, which the API serves at /. Without Node.js the API still runs; / says

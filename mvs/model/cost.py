@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+import mvs.model.precision as precision
 from mvs.check import check_shapes
 from mvs.model.layers import group_norm
 
@@ -52,7 +53,8 @@ def cost_maps(ref_feat: torch.Tensor, warped: list[torch.Tensor], view_weight: V
         B, C, Db, H, W = (sizes[k] for k in ("B", "C", "Db", "H", "W"))
         sq = (w_feat - ref_feat.unsqueeze(2)) ** 2
         flat = sq.permute(0, 2, 1, 3, 4).reshape(B * Db, C, H, W)
-        weight = view_weight(flat).reshape(B, Db, 1, H, W).permute(0, 2, 1, 3, 4)
+        with precision.cost_region(flat.device.type):
+            weight = view_weight(flat).reshape(B, Db, 1, H, W).permute(0, 2, 1, 3, 4)
         term = (1.0 + weight) * sq
         total = term if total is None else total + term
     if total is None:

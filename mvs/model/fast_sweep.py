@@ -15,7 +15,10 @@ logits without gradients, with these changes, none of which alters the maths:
   input gates and attention-gate input are one convolution batched over the planes of a block;
 - the attention gate's block-state term ``W_a,B * B(t-1)`` is computed once per block instead of once
   per plane (B(t-1) only changes at block ends);
-- the pointwise LSTM updates run in place on preallocated state buffers.
+- the pointwise LSTM updates run in place on preallocated state buffers;
+- on CPU, warping + subtraction of the reference + squaring, and the view-weighted sum over the sources,
+  run as the fused kernels of :mod:`mvs.model.cpu_kernels` when they can be compiled (one pass each over
+  the block's squared differences instead of several; bit-identical to the PyTorch ops they replace).
 
 Its arithmetic follows the network's one policy (:mod:`mvs.model.precision`): the same parts in float32.
 
@@ -36,6 +39,7 @@ from torch import nn
 import mvs.model.precision as precision
 from mvs.check import check_shapes
 from mvs.geometry import normalise_uv, pixel_grid
+from mvs.model import cpu_kernels
 from mvs.model.convlstm import ConvLSTMCell
 from mvs.model.nr2net import NR2Net
 from mvs.model.precision import fp32, like
@@ -198,6 +202,10 @@ class FastSweep:
         chunk_bytes: the most memory the warped source features of one chunk of planes may take; a block
             of s planes is warped in chunks of planes that fit (peak memory then stays bounded for
             large images and many sources; it never depends on D).
+        fused_kernels: on CPU tensors, warp + squared differences and the view-weighted sum run as the
+            fused kernels of :mod:`mvs.model.cpu_kernels` (one pass each instead of several; the same
+            arithmetic). None: when they load (a compiler is there), else the PyTorch ops; True: required
+            (an error names why they are unavailable); False: never.
     """
 
     def __init__(
@@ -208,6 +216,7 @@ class FastSweep:
         compile: bool = False,
         compile_backend: str | Callable = "inductor",
         compile_lstm: bool = False,
+        fused_kernels: bool | None = None,
     ) -> None:
         if chunk_bytes < 1:
             raise ValueError(f"chunk_bytes must be positive, got {chunk_bytes}")
@@ -215,6 +224,7 @@ class FastSweep:
         self.chunk_bytes = chunk_bytes
         self.cfg = model.cfg
         self.channels_last = channels_last
+        self.fused_kernels = fused_kernels
         self.cells = [_FusedCell(c) for c in model.regularizer.cells]
         self.refresh()
         self._warp_cost = _Compiled(self._warp_cost_eager, compile_backend) if compile else None
@@ -279,6 +289,15 @@ class FastSweep:
             return self._warp_fp32(src_feats, src_P_ref, depths, B, N, C, Db, H, W)
 
     def _warp_fp32(self, src_feats, src_P_ref, depths, B: int, N: int, C: int, Db: int, H: int, W: int):
+        grid_n = self._sample_grid(src_feats, src_P_ref, depths, B, N, Db, H, W)
+        flat = fp32(src_feats).reshape(B * N, C, *src_feats.shape[-2:]).contiguous()
+        # NCHW sampling (measured: faster than from NHWC features, which is also slower on smooth grids).
+        warped = F.grid_sample(flat, grid_n, mode="bilinear", padding_mode="zeros", align_corners=True)
+        return warped.view(B, N, C, Db, H, W)
+
+    def _sample_grid(self, src_feats, src_P_ref, depths, B: int, N: int, Db: int, H: int, W: int) -> torch.Tensor:
+        """(B N, Db H, W, 2) ``grid_sample`` coordinates (align_corners=True) of every reference pixel on each
+        plane in each source; a point behind a source camera gets coordinates far outside (zero)."""
         T = fp32(src_P_ref).reshape(B * N, 4, 4)
         grid = pixel_grid(H, W, src_feats.device, T.dtype)  # (3, HW)
         rot = T[:, :3, :3] @ grid  # (BN, 3, HW)
@@ -288,11 +307,34 @@ class FastSweep:
         valid = z > 1e-6
         uv = torch.where(valid, xyz[:, :2] / z.clamp(min=1e-6), torch.full_like(xyz[:, :2], -1e6))
         uv = uv.permute(0, 2, 3, 1).reshape(B * N, Db * H, W, 2)
-        grid_n = normalise_uv(uv, src_feats.shape[-2], src_feats.shape[-1])
-        flat = fp32(src_feats).reshape(B * N, C, *src_feats.shape[-2:]).contiguous()
-        # NCHW sampling (measured: faster than from NHWC features, which is also slower on smooth grids).
-        warped = F.grid_sample(flat, grid_n, mode="bilinear", padding_mode="zeros", align_corners=True)
-        return warped.view(B, N, C, Db, H, W)
+        return normalise_uv(uv, src_feats.shape[-2], src_feats.shape[-1])
+
+    def _use_fused(self, x: torch.Tensor) -> bool:
+        """Whether this sweep runs the fused CPU kernels (see ``fused_kernels``)."""
+        if self.fused_kernels is False or self._warp_cost is not None or not self.channels_last:
+            return False
+        if x.device.type != "cpu":
+            return False
+        if cpu_kernels.load() is None:
+            if self.fused_kernels:
+                raise RuntimeError(f"fused CPU kernels required but unavailable: {cpu_kernels.error()}")
+            return False
+        return True
+
+    def _fused_warp_cost(self, src_nhwc, ref_nhwc, src_feats, src_P_ref, planes, B, N, H, W, sections):
+        """:meth:`warp` + :meth:`cost` of a chunk of planes through the fused kernels: (B p, C, H, W)
+        channels-last negated cost maps, equal to the PyTorch ops' to the bit."""
+        p, C = planes.shape[1], src_nhwc.shape[-1]
+        with sections("warping"):  # with the kernels, this also subtracts the reference and squares
+            with precision.geometry_region(src_feats.device.type):
+                grid_n = self._sample_grid(src_feats, src_P_ref, planes, B, N, p, H, W)
+                sq6 = cpu_kernels.warp_sqdiff(src_nhwc, grid_n, ref_nhwc, N, p)  # (B, N, p, H, W, C)
+            del grid_n
+        with sections("cost map + view weights"):
+            sq = sq6.view(B * N * p, H, W, C).permute(0, 3, 1, 2)  # channels-last (B N p, C, H, W)
+            weight = fp32(self._view_weight(sq)).reshape(B, N, p, H, W)
+            total = cpu_kernels.weighted_cost(sq6, weight)  # (B, p, H, W, C)
+            return total.view(B * p, H, W, C).permute(0, 3, 1, 2)
 
     def cost(self, ref_feat: torch.Tensor, warped: torch.Tensor, B: int, N: int) -> torch.Tensor:
         """Negated view-weighted cost maps -C(d) of a block, (B Db, C, H, W), from (B, N, C, Db, H, W) warped
@@ -324,10 +366,11 @@ class FastSweep:
         """:class:`ViewWeightNet` with its GroupNorms as :func:`group_norm_nhwc` in channels-last."""
         vw = self.model.view_weight
         gn = group_norm_nhwc if self.channels_last else _gn
-        x = torch.relu_(gn(vw.conv_in(sq), vw.norm_in))
-        y = torch.relu_(gn(vw.res1(x), vw.res_norm1))
-        x = torch.relu_(x.add_(gn(vw.res2(y), vw.res_norm2)))
-        return torch.sigmoid_(vw.conv_out(x))
+        with precision.cost_region(sq.device.type):
+            x = torch.relu_(gn(vw.conv_in(sq), vw.norm_in))
+            y = torch.relu_(gn(vw.res1(x), vw.res_norm1))
+            x = torch.relu_(x.add_(gn(vw.res2(y), vw.res_norm2)))
+            return torch.sigmoid_(vw.conv_out(x))
 
     def sweep(
         self,
@@ -360,6 +403,10 @@ class FastSweep:
         nl = reg.non_local_cell
         s = self.cfg.block_size
         ref_feat = self._fmt(fp32(ref_feat))
+        fused = self._use_fused(ref_feat)
+        if fused:  # NHWC copies for the kernels, once per sweep
+            ref_nhwc = ref_feat.permute(0, 2, 3, 1).contiguous()
+            src_nhwc = fp32(src_feats).permute(0, 1, 3, 4, 2).reshape(B * N, *src_feats.shape[-2:], C).contiguous()
         states = [_CellState() for _ in reg.cells]
         block_state: torch.Tensor | None = None
         for start in range(0, D, s):
@@ -371,7 +418,10 @@ class FastSweep:
             x = None
             for c0 in range(0, Db, chunk):
                 planes = block[:, c0 : c0 + chunk]
-                if self._warp_cost is not None:
+                if fused:
+                    part = self._fused_warp_cost(src_nhwc, ref_nhwc, src_feats, src_P_ref, planes, B, N, H, W,
+                                                 sections)
+                elif self._warp_cost is not None:
                     with sections("warping + cost map (compiled)"):
                         part = self._fmt(self._warp_cost(ref_feat, src_feats, src_P_ref, planes, H, W))
                 else:

@@ -7,7 +7,8 @@ scattered ``.float()`` casts):
 
 - the geometry: the warping's sampling coordinates and the features it samples (:func:`geometry_region`,
   where autocast is off, and :func:`fp32`): sub-pixel positions need the mantissa;
-- the cost maps C(d): squared differences of float32 features (:func:`fp32`);
+- the cost maps C(d): squared differences of float32 features (:func:`fp32`), and their view weights
+  (:func:`cost_region`);
 - the recurrent state: the LSTM gates' non-linearities, the cell state c, the depth attention's gates and
   the block state B(t) (:func:`fp32`): they accumulate over hundreds of planes;
 - the logits handed to the winner-take-all (:func:`fp32`).
@@ -42,6 +43,16 @@ def like(x: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
 
 def geometry_region(device_type: str) -> contextlib.AbstractContextManager:
     """Autocast off: the warping runs in float32 inside it."""
+    return torch.autocast(device_type=device_type, enabled=False)
+
+
+def cost_region(device_type: str) -> contextlib.AbstractContextManager:
+    """Autocast off: the view-weight network of the cost maps runs in float32 inside it.
+
+    Its convolutions are tiny (C -> 4 channels) but read the squared differences, the largest tensor of a
+    plane: under autocast each block's squared differences would first be cast to the low precision, which
+    costs more than the convolution saves (measured on CPU), and the weights are then of float32 quality.
+    """
     return torch.autocast(device_type=device_type, enabled=False)
 
 

@@ -1,0 +1,176 @@
+"""The fused CPU kernels (mvs/model/cpu_kernels.cpp): bit for bit the PyTorch ops they replace, used by the
+fast sweep when they load, and a working fallback when they cannot be built."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from mvs.model import NR2Config, build_model, cpu_kernels
+from mvs.model.fast_sweep import FastSweep
+
+needs_kernels = pytest.mark.skipif(cpu_kernels.load() is None,
+                                   reason=f"fused CPU kernels unavailable here: {cpu_kernels.error()}")
+
+
+def _grid(BN: int, P: int, H: int, W: int, smooth: bool) -> torch.Tensor:
+    g = torch.Generator().manual_seed(7)
+    if smooth:  # a homography-like warp, partly off the source
+        yy, xx = torch.meshgrid(torch.linspace(-1.1, 1.05, H), torch.linspace(-1.05, 1.1, W), indexing="ij")
+        base = torch.stack([xx * 0.97 + 0.01 * yy, yy * 1.01], -1)
+        grid = torch.cat([base + 0.013 * p for p in range(P)], 0).unsqueeze(0).repeat(BN, 1, 1, 1)
+    else:
+        grid = torch.rand(BN, P * H, W, 2, generator=g) * 2.6 - 1.3
+    grid = grid.contiguous()
+    grid[0, :3, :4] = 2.0 * -1e6 / (W - 1) - 1.0  # a point behind the source camera (the sweep's -1e6)
+    grid[-1, -1, -1] = float("nan")  # NaN in, NaN out, as grid_sample
+    return grid
+
+
+def _reference_sqdiff(src, grid, ref, N, P):
+    """What FastSweep does without the kernels: grid_sample, then (warped - ref) ** 2 into NHWC."""
+    BN, C, Hs, Ws = src.shape
+    B, _, H, W = ref.shape
+    warped = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    warped = warped.view(B, N, C, P, H, W)
+    out = torch.empty(B, N, P, H, W, C)
+    for n in range(N):
+        torch.sub(warped[:, n].permute(0, 2, 3, 4, 1), ref.permute(0, 2, 3, 1).unsqueeze(1), out=out[:, n])
+    return out.square_()
+
+
+@needs_kernels
+@pytest.mark.parametrize(("C", "smooth"), [(32, True), (32, False), (8, True), (5, False)])
+def test_warp_sqdiff_is_grid_sample_minus_reference_squared_to_the_bit(C: int, smooth: bool) -> None:
+    B, N, P, H, W, Hs, Ws = 2, 3, 4, 12, 20, 14, 18
+    torch.manual_seed(C)
+    src = torch.randn(B * N, C, Hs, Ws)
+    ref = torch.randn(B, C, H, W)
+    grid = _grid(B * N, P, H, W, smooth)
+    expected = _reference_sqdiff(src, grid, ref, N, P)
+    got = cpu_kernels.warp_sqdiff(src.permute(0, 2, 3, 1).contiguous(), grid,
+                                  ref.permute(0, 2, 3, 1).contiguous(), N, P)
+    assert got.shape == (B, N, P, H, W, C)
+    torch.testing.assert_close(got, expected, rtol=0, atol=0, equal_nan=True)
+
+
+@needs_kernels
+def test_weighted_cost_is_the_negated_weighted_mean_to_the_bit() -> None:
+    B, N, P, H, W, C = 2, 4, 3, 6, 10, 32
+    torch.manual_seed(3)
+    sq = torch.rand(B, N, P, H, W, C)
+    weight = torch.rand(B, N, P, H, W)
+    w1 = (weight + 1.0).unsqueeze(-1)
+    total = sq[:, 0].mul(w1[:, 0])
+    for n in range(1, N):
+        total.addcmul_(sq[:, n], w1[:, n])
+    expected = total.div_(N).neg_()
+    assert torch.equal(cpu_kernels.weighted_cost(sq, weight), expected)
+
+
+@needs_kernels
+def test_kernels_refuse_what_they_cannot_take() -> None:
+    src, grid, ref = torch.zeros(2, 4, 4, 8), torch.zeros(2, 8, 4, 2), torch.zeros(1, 4, 4, 8)
+    with pytest.raises(ValueError, match="N=3"):
+        cpu_kernels.warp_sqdiff(src, grid, ref, 3, 2)
+    with pytest.raises(ValueError, match="float32 CPU"):
+        cpu_kernels.warp_sqdiff(src.double(), grid, ref, 2, 2)
+
+
+@needs_kernels
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_fast_sweep_with_the_kernels_equals_it_without(precision: str) -> None:
+    torch.manual_seed(11)
+    model = build_model(NR2Config(block_size=4)).eval()
+    B, N, C, H, W, D = 2, 2, model.cfg.feature_channels, 16, 24, 10
+    ref = torch.randn(B, C, H, W)
+    src = torch.randn(B, N, C, H, W)
+    T = torch.eye(4).repeat(B, N, 1, 1)
+    T[..., 0, 3] = torch.tensor([[3.0, -2.0], [1.5, 4.0]])
+    T[..., 0, 2] = 0.02
+    depths = torch.linspace(1.0, 4.0, D).repeat(B, 1)
+    runs = {}
+    for fused in (True, False):
+        fs = FastSweep(model, fused_kernels=fused)
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+            runs[fused] = torch.stack([logit for _, logit in fs.sweep(ref, src, T, depths)])
+    assert torch.equal(runs[True], runs[False])
+
+
+def _run(code: str, env: dict[str, str]) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
+                          env={**os.environ, **env}, timeout=600)
+
+
+def test_turned_off_the_sweep_uses_the_pytorch_ops_and_says_why() -> None:
+    proc = _run(
+        """
+        import torch
+        from mvs.model import cpu_kernels
+        from mvs.model import NR2Config, build_model
+        from mvs.model.fast_sweep import FastSweep
+        assert cpu_kernels.load() is None and "NR2_CPU_KERNELS=0" in cpu_kernels.error()
+        model = build_model(NR2Config(block_size=4)).eval()
+        C = model.cfg.feature_channels
+        ref, src, T = torch.randn(1, C, 8, 8), torch.randn(1, 1, C, 8, 8), torch.eye(4).view(1, 1, 4, 4)
+        with torch.inference_mode():
+            logits = [l for _, l in FastSweep(model).sweep(ref, src, T, torch.linspace(1, 2, 4).view(1, 4))]
+        assert len(logits) == 4
+        try:
+            list(FastSweep(model, fused_kernels=True).sweep(ref, src, T, torch.linspace(1, 2, 4).view(1, 4)))
+        except RuntimeError as exc:
+            assert "required but unavailable" in str(exc) and "NR2_CPU_KERNELS=0" in str(exc), exc
+        else:
+            raise AssertionError("fused_kernels=True must fail when they are off")
+        print("ok")
+        """,
+        {"NR2_CPU_KERNELS": "0", "PYTHONPATH": _pythonpath()},
+    )
+    assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-3000:]
+
+
+def test_a_failing_compiler_warns_and_leaves_nothing_in_the_cache(tmp_path) -> None:
+    proc = _run(
+        """
+        import warnings
+        from mvs.model import cpu_kernels
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            assert cpu_kernels.load() is None
+        assert any("fused CPU kernels unavailable" in str(w.message) for w in caught), caught
+        print("error:", cpu_kernels.error())
+        """,
+        {"NR2_KERNEL_CACHE": str(tmp_path / "cache"), "CXX": str(tmp_path / "no-such-compiler"),
+         "PYTHONPATH": _pythonpath()},
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "error:" in proc.stdout
+    # The private build folder is gone and no partial extension or lock is left for the next process.
+    leftovers = list((tmp_path / "cache").rglob("*")) if (tmp_path / "cache").exists() else []
+    assert leftovers == [], leftovers
+
+
+@needs_kernels
+def test_the_cache_holds_one_whole_extension_and_is_reused(tmp_path) -> None:
+    code = """
+        from mvs.model import cpu_kernels
+        assert cpu_kernels.load() is not None, cpu_kernels.error()
+        print(cpu_kernels.module_name())
+        """
+    env = {"NR2_KERNEL_CACHE": str(cpu_kernels.cache_dir()), "PYTHONPATH": _pythonpath()}
+    first = _run(code, env)
+    assert first.returncode == 0, first.stderr[-3000:]
+    name = first.stdout.split()[-1]
+    assert (cpu_kernels.cache_dir() / f"{name}.so").is_file()
+    assert not [p for p in cpu_kernels.cache_dir().iterdir() if p.name.startswith(name) and p.suffix != ".so"]
+
+
+def _pythonpath() -> str:
+    here = os.path.dirname(os.path.abspath(__file__))
+    return os.pathsep.join([os.path.dirname(here), here, os.environ.get("PYTHONPATH", "")])
