@@ -445,7 +445,9 @@ def render() -> str:
              "in the same benchmark run; new = this checkout (`InferenceOptions(engine=\"fast\")`, the default).",
              "Both run the shipped checkpoint, fp32, the same inputs and the same number of threads. CPU s is the",
              "process CPU time (the machine is shared; CPU time is far less sensitive to other load than wall",
-             "time, and with one thread it is the engine's own op time).", ""]
+             "time, and with one thread it is the engine's own op time). The runs below used the weights shipped",
+             "before 2026-12-16's step-190 weights (`git show 733e82a:mvs/weights/nr2net.pt`): the speed does not",
+             "depend on the weights; the depth figures against the ground truth do.", ""]
     if cmp:
         m = cmp["machine"]
         runs = cmp["runs"]
