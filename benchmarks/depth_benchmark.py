@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import hashlib
 import json
 import os
 import platform
@@ -298,7 +299,8 @@ def sub(spec: dict, base: Path | None) -> dict:
 def do_profile(args) -> dict:
     common = {"width": 320, "height": 256, "views": args.views, "threads": args.threads,
               "checkpoint": str(CHECKPOINT), "num_depth": args.profile_planes, "profile": True}
-    out = {"machine": machine(), "threads": args.threads, "planes": args.profile_planes, "views": args.views}
+    out = {"machine": machine(), "threads": args.threads, "planes": args.profile_planes, "views": args.views,
+           "checkpoint_sha256": checkpoint_sha256()}
     out["peak"] = sub({"mode": "peak", "threads": args.threads}, None)
     for engine in ("base", "new"):
         out[engine] = sub({**common, "engine": engine}, args.base)
@@ -358,7 +360,7 @@ def do_compare(args) -> dict:
             "repeat_identical": bool(np.array_equal(np.load(tmp / "new0.npz")["depth"],
                                                     np.load(tmp / f"new{args.reps - 1}.npz")["depth"]))}
     out = {"machine": machine(), "threads": args.threads, "views": args.views, "D": args.compare_depth,
-           "runs": runs, "agreement": same, "quality": quality}
+           "runs": runs, "agreement": same, "quality": quality, "checkpoint_sha256": checkpoint_sha256()}
     if "new_bf16" in saved:  # bf16 against the fp32 maps of the same engine (the stated tolerance)
         c = saved["new_bf16"]
         rel16 = np.abs(c["depth"] - b["depth"]) / b["depth"]
@@ -433,6 +435,21 @@ def _svg_plot(rows: list[dict], path: Path) -> None:
     path.write_text("\n".join(parts) + "\n")
 
 
+def checkpoint_sha256() -> str:
+    return hashlib.sha256(CHECKPOINT.read_bytes()).hexdigest()
+
+
+def _weights_note(data: dict | None) -> str:
+    """Which weights the measurements used (the speed does not depend on them; the depth figures do)."""
+    sha = (data or {}).get("checkpoint_sha256")
+    if sha is None:  # measured before the runs recorded it
+        return ("The runs below used the weights shipped before 2026-12-16's step-190 weights (`git show "
+                "733e82a:mvs/weights/nr2net.pt`): the speed does not depend on the weights; the depth figures "
+                "against the ground truth do.")
+    which = "the shipped weights" if sha == checkpoint_sha256() else "weights that are no longer the shipped ones"
+    return f"The runs below used {which} (SHA-256 {sha[:12]})."
+
+
 def render() -> str:
     def load(name: str) -> dict | None:
         p = DATA / f"{name}.json"
@@ -445,9 +462,7 @@ def render() -> str:
              "in the same benchmark run; new = this checkout (`InferenceOptions(engine=\"fast\")`, the default).",
              "Both run the shipped checkpoint, fp32, the same inputs and the same number of threads. CPU s is the",
              "process CPU time (the machine is shared; CPU time is far less sensitive to other load than wall",
-             "time, and with one thread it is the engine's own op time). The runs below used the weights shipped",
-             "before 2026-12-16's step-190 weights (`git show 733e82a:mvs/weights/nr2net.pt`): the speed does not",
-             "depend on the weights; the depth figures against the ground truth do.", ""]
+             "time, and with one thread it is the engine's own op time). " + _weights_note(cmp or prof), ""]
     if cmp:
         m = cmp["machine"]
         runs = cmp["runs"]
