@@ -1,0 +1,117 @@
+"""Calibrate the fusion on held-out scenes, then apply the chosen settings to another scene (issue 9).
+
+Reconstructs each calibration scene once (`nr2 reconstruct`, the service's defaults but --num-depth), fuses
+its depth maps with every setting of a grid and scores the clouds against the scene's gt_points.ply
+(precision / recall / F at the default tau). The setting with the highest mean recall among those whose mean
+precision is at least --min-precision is then applied to the --target scene (never part of the grid's
+choice), whose figures are the honest ones.
+
+Usage:
+    python scripts/fusion_grid.py --calib out/fusion_calib --seeds 2100000 2100001 2100002 2100003 \
+        --target out/demo/scene --num-depth 64 [--json docs/eval/fusion_calibration.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import subprocess
+import sys
+import tempfile
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+
+from mvs.fusion.dynamic import FusionParams
+from mvs.fusion.scene_fusion import fuse_depth_dir
+from mvs.io.ply import read_ply
+from mvs.metrics.points import point_errors
+from mvs.scene import load_scene
+
+NR2 = str(Path(sys.executable).with_name("nr2"))
+
+
+def grid() -> list[FusionParams]:
+    base = FusionParams(device="cpu")
+    out = [replace(base, mode="nr2", tau0=t, eps_per_mu=e, eta_per_mu=h)
+           for t, e, h in itertools.product((0.6, 0.3, 0.15, 0.05), (0.25, 0.5), (1 / 1300, 2 / 1300, 4 / 1300))]
+    out += [replace(base, mode="d2hc", d2hc_prob=p) for p in (0.35, 0.2, 0.1, 0.05)]
+    out += [replace(base, mode="fixed", fixed_rel_depth=r, fixed_reproj_px=px, fixed_min_views=v, fixed_prob=p)
+            for r, px, v, p in itertools.product((0.003, 0.005, 0.01), (0.5, 1.0, 2.0), (1, 2, 3), (0.0, 0.1, 0.3))]
+    return out
+
+
+def label(p: FusionParams) -> dict:
+    keys = {"nr2": ("tau0", "eps_per_mu", "eta_per_mu"), "d2hc": ("d2hc_prob",),
+            "fixed": ("fixed_rel_depth", "fixed_reproj_px", "fixed_min_views", "fixed_prob")}[p.mode]
+    d = asdict(p)
+    return {"mode": p.mode, **{k: round(d[k], 6) for k in keys}}
+
+
+def reconstruct(scene: Path, out: Path, num_depth: int) -> None:
+    if (out / "depths").is_dir():
+        return
+    subprocess.run([NR2, "reconstruct", str(scene), "--out", str(out), "--num-depth", str(num_depth)],
+                   check=True, capture_output=True, text=True)
+
+
+def score(scene_dir: Path, depth_dir: Path, params: FusionParams) -> dict:
+    scene = load_scene(scene_dir)
+    gt = read_ply(scene.gt_points_path).points
+    with tempfile.TemporaryDirectory() as tmp:
+        report = fuse_depth_dir(scene, depth_dir, tmp, params)
+        pts = read_ply(Path(tmp) / "points.ply").points if report.points else np.zeros((0, 3))
+    e = point_errors(pts, gt)
+    return {"points": int(report.points), "precision": e.precision, "recall": e.recall, "fscore": e.fscore}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--calib", type=Path, required=True, help="folder for the calibration scenes and outputs")
+    ap.add_argument("--seeds", type=int, nargs="+", required=True, help="nr2 synth seeds of the calibration scenes")
+    ap.add_argument("--kind", default="object")
+    ap.add_argument("--size", default="160x128")
+    ap.add_argument("--views", type=int, default=5)
+    ap.add_argument("--target", type=Path, required=True, help="the scene the chosen setting is applied to")
+    ap.add_argument("--num-depth", type=int, default=64)
+    ap.add_argument("--min-precision", type=float, default=0.90)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    pairs = []
+    for seed in args.seeds:
+        scene = args.calib / f"{args.kind}_{seed}"
+        if not scene.is_dir():
+            subprocess.run([NR2, "synth", str(scene), "--seed", str(seed), "--kind", args.kind, "--views",
+                            str(args.views), "--size", args.size], check=True, capture_output=True, text=True)
+        reconstruct(scene, args.calib / f"{args.kind}_{seed}_out", args.num_depth)
+        pairs.append((scene, args.calib / f"{args.kind}_{seed}_out"))
+    target_out = args.calib / "target_out"
+    reconstruct(args.target, target_out, args.num_depth)
+    rows = []
+    for p in grid():
+        per = [score(s, d, p) for s, d in pairs]
+        rows.append({"setting": label(p), "precision": float(np.mean([r["precision"] for r in per])),
+                     "recall": float(np.mean([r["recall"] for r in per])),
+                     "fscore": float(np.mean([r["fscore"] for r in per]))})
+    ok = [r for r in rows if r["precision"] >= args.min_precision]
+    best = max(ok, key=lambda r: r["recall"]) if ok else max(rows, key=lambda r: r["fscore"])
+    chosen = next(p for p in grid() if label(p) == best["setting"])
+    default = FusionParams(device="cpu")
+    result = {"calibration": {"seeds": args.seeds, "kind": args.kind, "size": args.size, "views": args.views,
+                              "num_depth": args.num_depth, "min_precision": args.min_precision},
+              "grid": rows, "chosen": best,
+              "target": {"scene": str(args.target), "chosen": score(args.target, target_out, chosen),
+                         "default": score(args.target, target_out, default)}}
+    for r in sorted(rows, key=lambda r: -r["recall"])[:12]:
+        print(f"{r['setting']}: precision {r['precision']:.3f} recall {r['recall']:.3f} F {r['fscore']:.3f}")
+    print("chosen on the calibration scenes:", best)
+    print("target with the chosen setting:", result["target"]["chosen"])
+    print("target with the default:", result["target"]["default"])
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
