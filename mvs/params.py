@@ -52,7 +52,7 @@ class Param:
     Attributes:
         default: the value when none is given.
         doc: one sentence for the API schema, the CLI help and the docs.
-        ge / le: the engine's bounds of an integer (None: unbounded).
+        ge / le: the engine's bounds of a number (None: unbounded).
         choices: the accepted values of a string (None: any).
         service_ge / service_le: the service's bounds where they are tighter than the engine's (a job
             must fit a worker: more planes or pixels cost memory and time); None: the engine's.
@@ -61,11 +61,11 @@ class Param:
 
     default: Any
     doc: str
-    ge: int | None = None
-    le: int | None = None
+    ge: float | None = None
+    le: float | None = None
     choices: tuple[str, ...] | None = None
-    service_ge: int | None = None
-    service_le: int | None = None
+    service_ge: float | None = None
+    service_le: float | None = None
     min_length: int | None = None
     max_length: int | None = None
 
@@ -86,12 +86,12 @@ class Param:
             raise ConfigError(f"{name} must be <= {self.le}, got {value}")
 
     @property
-    def api_ge(self) -> int | None:
+    def api_ge(self) -> float | None:
         """The lower bound of a job (the service's, else the engine's)."""
         return self.service_ge if self.service_ge is not None else self.ge
 
     @property
-    def api_le(self) -> int | None:
+    def api_le(self) -> float | None:
         """The upper bound of a job (the service's, else the engine's)."""
         return self.service_le if self.service_le is not None else self.le
 
@@ -103,6 +103,15 @@ VIEWS = Param(None, "Ids of the views to reconstruct (at least 2); null for ever
               min_length=2, max_length=10000)
 NUM_SRC = Param(4, "Source views per reference view.", ge=1, service_le=10)
 FUSION = Param("nr2", "Fusion of the depth maps into one point cloud.", choices=FUSION_MODES)
+FIXED_REL_DEPTH = Param(0.01, "fusion=fixed only: largest relative depth difference of a consistent source view.",
+                        ge=1e-4, le=0.5)
+FIXED_REPROJ_PX = Param(1.0, "fusion=fixed only: largest reprojection error of a consistent source view, pixels.",
+                        ge=0.01, le=50.0)
+FIXED_MIN_VIEWS = Param(3, "fusion=fixed only: consistent source views a pixel needs to be kept.", ge=1,
+                        service_le=10)
+FIXED_PROB = Param(0.8, "fusion=fixed only: lowest confidence a pixel needs to be kept.", ge=0.0, le=0.999)
+"""The ``fixed`` mode's thresholds; the defaults are MVSNet's (:class:`mvs.fusion.dynamic.FusionParams`). Settings
+calibrated on held-out scenes for the shipped weights are in docs/MODEL.md (``scripts/fusion_grid.py``)."""
 PRECISION = Param(
     "auto",
     "Arithmetic of the network on the device that runs it (auto: bf16 where the device runs it natively, "
@@ -140,6 +149,10 @@ JOB_PARAMS: dict[str, Param] = {
     "views": VIEWS,
     "num_src": NUM_SRC,
     "fusion": FUSION,
+    "fixed_rel_depth": FIXED_REL_DEPTH,
+    "fixed_reproj_px": FIXED_REPROJ_PX,
+    "fixed_min_views": FIXED_MIN_VIEWS,
+    "fixed_prob": FIXED_PROB,
     "precision": PRECISION,
     "sfm_max_dim": SFM_MAX_DIM,
     "sfm_matcher": SFM_MATCHER,
@@ -185,6 +198,10 @@ class ReconstructParams:
     views: tuple[int, ...] | None = VIEWS.field()
     num_src: int = NUM_SRC.field()
     fusion: str = FUSION.field()
+    fixed_rel_depth: float = FIXED_REL_DEPTH.field()
+    fixed_reproj_px: float = FIXED_REPROJ_PX.field()
+    fixed_min_views: int = FIXED_MIN_VIEWS.field()
+    fixed_prob: float = FIXED_PROB.field()
     precision: str = PRECISION.field()
     device: str = DEVICE.field()
     refine_radius: int = REFINE_RADIUS.field()

@@ -243,7 +243,9 @@ def reconstruct(
         raise Canceled(f"canceled before fusion ({total} of {total} views done)")
     if progress:
         progress(ProgressEvent("fusion", total, total, message=f"fusing ({params.fusion})"))
-    fusion = fuse_depth_dir(scene, out_dir, out_dir, FusionParams(mode=params.fusion, device=params.device))
+    fusion = fuse_depth_dir(scene, out_dir, out_dir, FusionParams(
+        mode=params.fusion, fixed_rel_depth=params.fixed_rel_depth, fixed_reproj_px=params.fixed_reproj_px,
+        fixed_min_views=params.fixed_min_views, fixed_prob=params.fixed_prob, device=params.device))
     warnings = [EMPTY_CLOUD_WARNING] if fusion.points == 0 else []
     if progress:
         summary = f"{fusion.points} points in {fusion.seconds:.1f} s"

@@ -62,7 +62,11 @@ def test_every_job_parameter_reaches_the_engine_or_sfm() -> None:
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [({"num_depth": 1}, "num_depth must be >= 2"), ({"max_dim": 8}, "max_dim must be >= 16"),
-     ({"fusion": "magic"}, "fusion must be one of"), ({"confidence_radius": -1}, "confidence_radius must be >= 0")],
+     ({"fusion": "magic"}, "fusion must be one of"), ({"confidence_radius": -1}, "confidence_radius must be >= 0"),
+     ({"fixed_rel_depth": 0.0}, "fixed_rel_depth must be >= 0.0001"),
+     ({"fixed_prob": 1.0}, "fixed_prob must be <= 0.999"),
+     ({"fixed_min_views": 0}, "fixed_min_views must be >= 1"),
+     ({"fixed_reproj_px": 0.0}, "fixed_reproj_px must be >=")],
 )
 def test_the_engine_checks_its_ranges(kwargs: dict, message: str) -> None:
     with pytest.raises(ConfigError, match=message):

@@ -15,7 +15,7 @@ from mvs.io.cams import read_cam
 from mvs.io.pfm import read_pfm
 from mvs.model import NR2Config, build_model
 from mvs.model.checkpoint import load_model, save_checkpoint
-from mvs.pipeline import Canceled, ReconstructParams, reconstruct_depths, view_done
+from mvs.pipeline import Canceled, ReconstructParams, reconstruct, reconstruct_depths, view_done
 from nr2_cli.app import build_app
 
 TINY = NR2Config(block_size=4)
@@ -92,6 +92,21 @@ def test_bad_inputs_are_refused_before_computation(scene, checkpoint, tmp_path) 
         ReconstructParams(fusion="magic")
     with pytest.raises(ConfigError, match="num_depth"):
         ReconstructParams(num_depth=1)
+
+
+def test_the_fixed_fusion_thresholds_reach_the_fusion(scene, checkpoint, tmp_path) -> None:
+    """fusion=fixed with a job's own thresholds (docs/MODEL.md's calibrated ones) fuses with exactly those."""
+    from dataclasses import replace
+
+    loose = replace(PARAMS, fusion="fixed", fixed_rel_depth=0.2, fixed_reproj_px=20.0, fixed_min_views=1,
+                    fixed_prob=0.0)
+    result = reconstruct(scene, tmp_path / "loose", loose, checkpoint=checkpoint)
+    used = result.fusion.params
+    assert (used.mode, used.fixed_rel_depth, used.fixed_reproj_px, used.fixed_min_views, used.fixed_prob) == (
+        "fixed", 0.2, 20.0, 1, 0.0)
+    strict = replace(loose, fixed_min_views=3, fixed_prob=0.9, fixed_rel_depth=1e-4, fixed_reproj_px=0.01)
+    kept = reconstruct(scene, tmp_path / "loose", strict, checkpoint=checkpoint).fusion.points  # same depth maps
+    assert result.fusion.points > kept
 
 
 def test_cli_reconstruct(scene, checkpoint, tmp_path) -> None:
