@@ -57,14 +57,18 @@ def reconstruct(scene: Path, out: Path, num_depth: int) -> None:
                    check=True, capture_output=True, text=True)
 
 
-def score(scene_dir: Path, depth_dir: Path, params: FusionParams) -> dict:
-    scene = load_scene(scene_dir)
-    gt = read_ply(scene.gt_points_path).points
+def score(scene, gt: np.ndarray, depth_dir: Path, params: FusionParams) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         report = fuse_depth_dir(scene, depth_dir, tmp, params)
         pts = read_ply(Path(tmp) / "points.ply").points if report.points else np.zeros((0, 3))
     e = point_errors(pts, gt)
     return {"points": int(report.points), "precision": e.precision, "recall": e.recall, "fscore": e.fscore}
+
+
+def _loaded(scene_dir: Path, depth_dir: Path) -> tuple:
+    """(scene, ground-truth points, depth folder): read once, scored with every setting."""
+    scene = load_scene(scene_dir)
+    return scene, read_ply(scene.gt_points_path).points, depth_dir
 
 
 def main() -> None:
@@ -86,24 +90,27 @@ def main() -> None:
             subprocess.run([NR2, "synth", str(scene), "--seed", str(seed), "--kind", args.kind, "--views",
                             str(args.views), "--size", args.size], check=True, capture_output=True, text=True)
         reconstruct(scene, args.calib / f"{args.kind}_{seed}_out", args.num_depth)
-        pairs.append((scene, args.calib / f"{args.kind}_{seed}_out"))
+        pairs.append(_loaded(scene, args.calib / f"{args.kind}_{seed}_out"))
     target_out = args.calib / "target_out"
     reconstruct(args.target, target_out, args.num_depth)
+    target = _loaded(args.target, target_out)
+    settings = grid()
     rows = []
-    for p in grid():
-        per = [score(s, d, p) for s, d in pairs]
+    for p in settings:
+        per = [score(*pair, p) for pair in pairs]
         rows.append({"setting": label(p), "precision": float(np.mean([r["precision"] for r in per])),
                      "recall": float(np.mean([r["recall"] for r in per])),
                      "fscore": float(np.mean([r["fscore"] for r in per]))})
-    ok = [r for r in rows if r["precision"] >= args.min_precision]
-    best = max(ok, key=lambda r: r["recall"]) if ok else max(rows, key=lambda r: r["fscore"])
-    chosen = next(p for p in grid() if label(p) == best["setting"])
+    ok = [i for i, r in enumerate(rows) if r["precision"] >= args.min_precision]
+    pick = (max(ok, key=lambda i: rows[i]["recall"]) if ok
+            else max(range(len(rows)), key=lambda i: rows[i]["fscore"]))
+    best, chosen = rows[pick], settings[pick]
     default = FusionParams(device="cpu")
     result = {"calibration": {"seeds": args.seeds, "kind": args.kind, "size": args.size, "views": args.views,
                               "num_depth": args.num_depth, "min_precision": args.min_precision},
               "grid": rows, "chosen": best,
-              "target": {"scene": str(args.target), "chosen": score(args.target, target_out, chosen),
-                         "default": score(args.target, target_out, default)}}
+              "target": {"scene": str(args.target), "chosen": score(*target, chosen),
+                         "default": score(*target, default)}}
     for r in sorted(rows, key=lambda r: -r["recall"])[:12]:
         print(f"{r['setting']}: precision {r['precision']:.3f} recall {r['recall']:.3f} F {r['fscore']:.3f}")
     print("chosen on the calibration scenes:", best)

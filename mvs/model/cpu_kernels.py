@@ -32,6 +32,7 @@ from types import ModuleType
 import torch
 
 from mvs.check import check_shapes
+from mvs.model.precision import cpu_flags
 
 SOURCE = Path(__file__).with_name("cpu_kernels.cpp")
 ENV_SWITCH = "NR2_CPU_KERNELS"
@@ -43,19 +44,10 @@ _error: str | None = None
 _tried = False
 
 
-def _cpu_flags() -> set[str]:
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return set()
-    line = next((ln for ln in text.splitlines() if ln.startswith("flags")), "")
-    return set(line.split(":", 1)[-1].split())
-
-
 def compile_flags() -> list[str]:
     """-O3, plus AVX2/FMA code (x86-64-v3) where this CPU has them; nothing narrower than the machine's."""
     flags = ["-O3", "-fopenmp-simd"]
-    if platform.machine() in ("x86_64", "AMD64") and {"avx2", "fma", "bmi2"} <= _cpu_flags():
+    if platform.machine() in ("x86_64", "AMD64") and {"avx2", "fma", "bmi2"} <= cpu_flags():
         flags.append("-march=x86-64-v3")
     return flags
 

@@ -56,14 +56,20 @@ def cost_region(device_type: str) -> contextlib.AbstractContextManager:
     return torch.autocast(device_type=device_type, enabled=False)
 
 
-def cpu_has_bf16() -> bool:
-    """True when this CPU runs bf16 natively (AVX512-BF16 or AMX), where bf16 autocast pays off."""
+def cpu_flags() -> set[str]:
+    """The instruction-set flags of this CPU (Linux ``/proc/cpuinfo``; empty elsewhere)."""
     try:
         with open("/proc/cpuinfo") as f:
-            flags = f.read()
+            text = f.read()
     except OSError:
-        return False
-    return "avx512_bf16" in flags or "amx_bf16" in flags
+        return set()
+    line = next((ln for ln in text.splitlines() if ln.startswith("flags")), "")
+    return set(line.split(":", 1)[-1].split())
+
+
+def cpu_has_bf16() -> bool:
+    """True when this CPU runs bf16 natively (AVX512-BF16 or AMX), where bf16 autocast pays off."""
+    return bool({"avx512_bf16", "amx_bf16"} & cpu_flags())
 
 
 def resolve_precision(precision: str, device: torch.device) -> str:

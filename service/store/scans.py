@@ -15,50 +15,37 @@ from service.store.transitions import StoreBase
 class ReconcilerScans(StoreBase):
     """What ``service.reconcile`` asks and changes."""
 
+    def _job_ids(self, query) -> list[str]:
+        """The job ids a ``select(JobRow.id)`` query gives."""
+        with self.db.read() as session:
+            return list(session.execute(query).scalars().all())
+
     def stalled(self, stale_after_seconds: float) -> list[str]:
         """Running jobs whose heartbeat is older than the limit."""
         limit = self.clock() - timedelta(seconds=stale_after_seconds)
-        with self.db.read() as session:
-            return list(
-                session.execute(
-                    select(JobRow.id).where(
-                        JobRow.status == JobStatus.running.value,
-                        JobRow.heartbeat_at < limit,
-                    )
-                )
-                .scalars()
-                .all()
-            )
+        return self._job_ids(
+            select(JobRow.id).where(JobRow.status == JobStatus.running.value, JobRow.heartbeat_at < limit)
+        )
 
     def unenqueued(self, older_than_seconds: float = 0.0) -> list[str]:
         """Queued jobs never handed to the queue (the enqueue after the commit failed)."""
         limit = self.clock() - timedelta(seconds=older_than_seconds)
-        with self.db.read() as session:
-            return list(
-                session.execute(
-                    select(JobRow.id).where(
-                        JobRow.status == JobStatus.queued.value,
-                        JobRow.enqueued_at.is_(None),
-                        JobRow.deleted_at.is_(None),
-                        JobRow.committed_at <= limit,
-                    )
-                )
-                .scalars()
-                .all()
+        return self._job_ids(
+            select(JobRow.id).where(
+                JobRow.status == JobStatus.queued.value,
+                JobRow.enqueued_at.is_(None),
+                JobRow.deleted_at.is_(None),
+                JobRow.committed_at <= limit,
             )
+        )
 
     def queued(self) -> list[str]:
         """Every queued job, oldest commit first."""
-        with self.db.read() as session:
-            return list(
-                session.execute(
-                    select(JobRow.id)
-                    .where(JobRow.status == JobStatus.queued.value, JobRow.deleted_at.is_(None))
-                    .order_by(JobRow.committed_at)
-                )
-                .scalars()
-                .all()
-            )
+        return self._job_ids(
+            select(JobRow.id)
+            .where(JobRow.status == JobStatus.queued.value, JobRow.deleted_at.is_(None))
+            .order_by(JobRow.committed_at)
+        )
 
     def requeue_stalled(self, job_id: str, *, stale_after_seconds: float, max_attempts: int) -> JobStatus | None:
         """``running -> queued`` for a job whose worker stopped answering (or ``failed`` when it has
@@ -107,20 +94,15 @@ class ReconcilerScans(StoreBase):
     def ended_without_result(self, before: datetime, after: datetime) -> list[str]:
         """Ids of canceled or failed jobs with input files that ended between ``after`` and
         ``before`` (whose input the cleanup frees ahead of the rest of the job)."""
-        with self.db.read() as session:
-            return list(
-                session.execute(
-                    select(JobRow.id).where(
-                        JobRow.status.in_([JobStatus.canceled.value, JobStatus.failed.value]),
-                        JobRow.finished_at.is_not(None),
-                        JobRow.finished_at <= before,
-                        JobRow.finished_at > after,
-                        JobRow.input_files > 0,
-                    )
-                )
-                .scalars()
-                .all()
+        return self._job_ids(
+            select(JobRow.id).where(
+                JobRow.status.in_([JobStatus.canceled.value, JobStatus.failed.value]),
+                JobRow.finished_at.is_not(None),
+                JobRow.finished_at <= before,
+                JobRow.finished_at > after,
+                JobRow.input_files > 0,
             )
+        )
 
     def expire_uploading(self, job_id: str, now: datetime | None = None) -> bool:
         """``uploading -> failed`` for an abandoned upload about to be removed; False if it moved on."""

@@ -78,17 +78,23 @@ def submit_through_form(driver, server: str, archive: Path, params: dict[str, in
     return url.split("#/jobs/")[1]
 
 
+CANVAS_DATA = """
+    const c = document.getElementById('cloud-canvas');
+    const copy = document.createElement('canvas');
+    copy.width = c.width; copy.height = c.height;
+    const g = copy.getContext('2d');
+    g.drawImage(c, 0, 0);
+    const d = g.getImageData(0, 0, copy.width, copy.height).data;
+"""
+"""Script lines that read the WebGL canvas back into ``d`` (RGBA bytes) through a 2D copy."""
+
+
 def canvas_pixels(driver) -> tuple[int, int]:
     """(pixels that differ from the viewer's background, all pixels), read back from the WebGL canvas."""
     return tuple(
         driver.execute_script(
-            """
-            const c = document.getElementById('cloud-canvas');
-            const copy = document.createElement('canvas');
-            copy.width = c.width; copy.height = c.height;
-            const g = copy.getContext('2d');
-            g.drawImage(c, 0, 0);
-            const d = g.getImageData(0, 0, copy.width, copy.height).data;
+            CANVAS_DATA
+            + """
             let drawn = 0;
             for (let i = 0; i < d.length; i += 4) {
               if (Math.abs(d[i] - 0x11) + Math.abs(d[i + 1] - 0x15) + Math.abs(d[i + 2] - 0x1c) > 40) drawn++;
@@ -101,13 +107,8 @@ def canvas_pixels(driver) -> tuple[int, int]:
 
 def green_pixels(driver) -> int:
     return driver.execute_script(
-        """
-        const c = document.getElementById('cloud-canvas');
-        const copy = document.createElement('canvas');
-        copy.width = c.width; copy.height = c.height;
-        const g = copy.getContext('2d');
-        g.drawImage(c, 0, 0);
-        const d = g.getImageData(0, 0, copy.width, copy.height).data;
+        CANVAS_DATA
+        + """
         let n = 0;
         for (let i = 0; i < d.length; i += 4) if (d[i + 1] > 150 && d[i] < 120 && d[i + 2] < 160) n++;
         return n;
