@@ -1,5 +1,6 @@
-"""The fused CPU kernels (mvs/model/cpu_kernels.cpp): bit for bit the PyTorch ops they replace, used by the
-fast sweep when they load, and a working fallback when they cannot be built."""
+"""The fused CPU kernels (mvs/model/cpu_kernels.cpp): bit for bit the PyTorch ops they replace (the LSTM
+update within 1e-6: its exp is its own), used by the fast sweep when they load, and a working fallback when
+they cannot be built."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from mvs.model import NR2Config, build_model, cpu_kernels
-from mvs.model.fast_sweep import FastSweep
+from mvs.model.fast_sweep import FastSweep, lstm_pointwise
 
 needs_kernels = pytest.mark.skipif(cpu_kernels.load() is None,
                                    reason=f"fused CPU kernels unavailable here: {cpu_kernels.error()}")
@@ -100,7 +101,57 @@ def test_fast_sweep_with_the_kernels_equals_it_without(precision: str) -> None:
         fs = FastSweep(model, fused_kernels=fused)
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
             runs[fused] = torch.stack([logit for _, logit in fs.sweep(ref, src, T, depths)])
-    assert torch.equal(runs[True], runs[False])
+    # Warping and cost maps are bit-identical (tests above); the LSTM kernel's sigmoid and tanh are within
+    # about 1e-6 of PyTorch's, which stays below 1e-5 in the logits after a whole sweep.
+    torch.testing.assert_close(runs[True], runs[False], rtol=0, atol=1e-5 if precision == "fp32" else 2e-2)
+
+
+def _lstm_inputs(hd: int, H: int, W: int, scale: float, seed: int):
+    g = torch.Generator().manual_seed(seed)
+    cl = torch.channels_last
+    gates = (torch.randn(2, 4 * hd, H, W, generator=g) * scale).contiguous(memory_format=cl)
+    c = torch.randn(2, hd, H, W, generator=g).contiguous(memory_format=cl)
+    extra = torch.randn(2, hd, H, W, generator=g).contiguous(memory_format=cl)
+    return gates, c, extra
+
+
+@needs_kernels
+@pytest.mark.parametrize(("hd", "scale"), [(16, 1.0), (16, 12.0), (8, 4.0), (3, 30.0)])
+def test_lstm_update_is_the_pointwise_update_within_1e_6(hd: int, scale: float) -> None:
+    gates, c, extra = _lstm_inputs(hd, 7, 9, scale, hd)
+    for c_in, e_in in ((None, None), (c, None), (c, extra)):
+        h_ref, c_ref = lstm_pointwise(gates, None if c_in is None else c_in.clone(), e_in)
+        state = None if c_in is None else c_in.clone()
+        h, c_new = cpu_kernels.lstm_update(gates, state, e_in)
+        torch.testing.assert_close(h, h_ref, rtol=0, atol=1e-6)
+        torch.testing.assert_close(c_new, c_ref, rtol=1e-6, atol=1e-6)
+        assert h.is_contiguous(memory_format=torch.channels_last)
+        if state is not None:
+            assert c_new is state  # updated in place, as the eager update does
+
+
+@needs_kernels
+def test_lstm_update_saturates_and_propagates_nan_like_pytorch() -> None:
+    x = torch.tensor([float("nan"), float("inf"), -float("inf"), 1e4, -1e4, 88.5, -88.5, 0.0])
+    gates = x.view(1, 1, -1, 1).repeat(1, 4, 1, 1).contiguous(memory_format=torch.channels_last)
+    h, c = cpu_kernels.lstm_update(gates, None, None)
+    h_ref, c_ref = lstm_pointwise(gates, None, None)
+    torch.testing.assert_close(h, h_ref, rtol=0, atol=1e-6, equal_nan=True)
+    torch.testing.assert_close(c, c_ref, rtol=0, atol=1e-6, equal_nan=True)
+    assert torch.isnan(h.flatten()[0]) and not torch.isnan(h.flatten()[1:]).any()
+
+
+@needs_kernels
+def test_lstm_update_takes_a_state_that_is_not_channels_last() -> None:
+    gates, c, extra = _lstm_inputs(4, 5, 6, 3.0, 1)
+    state = c.contiguous()  # NCHW: the kernel works on a copy and writes the result back
+    h_ref, c_ref = lstm_pointwise(gates, c.clone(), extra)
+    h, c_new = cpu_kernels.lstm_update(gates, state, extra)
+    assert c_new is state
+    torch.testing.assert_close(state, c_ref, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(h, h_ref, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="4 hd"):
+        cpu_kernels.lstm_update(gates[:, :7], None, None)
 
 
 def _run(code: str, env: dict[str, str]) -> subprocess.CompletedProcess:
@@ -114,7 +165,7 @@ def test_turned_off_the_sweep_uses_the_pytorch_ops_and_says_why() -> None:
         import torch
         from mvs.model import cpu_kernels
         from mvs.model import NR2Config, build_model
-        from mvs.model.fast_sweep import FastSweep
+        from mvs.model.fast_sweep import FastSweep, lstm_pointwise
         assert cpu_kernels.load() is None and "NR2_CPU_KERNELS=0" in cpu_kernels.error()
         model = build_model(NR2Config(block_size=4)).eval()
         C = model.cfg.feature_channels

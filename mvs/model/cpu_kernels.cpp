@@ -2,11 +2,15 @@
 //
 // Each replaces a chain of PyTorch ops that makes several passes over the block's (B N P, C, H, W) squared
 // feature differences, the most memory-bound tensors of a plane, with one pass; the arithmetic is the
-// same, term for term, as the ops it replaces (tests/test_cpu_kernels.py compares them bit for bit).
+// same, term for term, as the ops it replaces (tests/test_cpu_kernels.py compares them bit for bit), except
+// lstm_update, whose exp is its own vectorisable one (within a stated tolerance).
 // All tensors are float32 and contiguous; "NHWC" means channels innermost.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 #include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <vector>
 #include <limits>
 
 
@@ -113,7 +117,88 @@ torch::Tensor weighted_cost(torch::Tensor sq, torch::Tensor weight) {
   return out;
 }
 
+// exp(x) for float32, written so that the compiler vectorises a loop of it (the C library's expf is a call
+// per element): Cody-Waite range reduction x = n ln2 + r, |r| <= ln2 / 2, Cephes' degree-7 polynomial for
+// e^r, and 2^n built in the exponent bits. Relative error about 2 ulp on [-87, 88]; clamped outside (e^x
+// under float32's smallest normal reads as it, over its largest as about 2^128 / 1.4: sigmoid and tanh below
+// saturate to exactly 0 / 1 / -1 there, as PyTorch's do). NaN in gives NaN out.
+__attribute__((always_inline)) static inline float exp_vec(float x) {
+  float xc = x > -87.33f ? x : -87.33f;  // selects, not fmin/fmax: they vectorise (-fno-trapping-math)
+  xc = xc < 88.37f ? xc : 88.37f;
+  const float n = std::floor(xc * 1.44269504088896341f + 0.5f);
+  float r = xc - n * 0.693359375f;
+  r = r - n * -2.12194440e-4f;
+  float p = 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  p = p * r * r + r + 1.0f;
+  const int32_t bits = ((int32_t)n + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &bits, sizeof(scale));
+  return x != x ? x : p * scale;
+}
+
+__attribute__((always_inline)) static inline float sigmoid_vec(float x) { return 1.f / (1.f + exp_vec(-x)); }
+
+// tanh(x) = 1 - 2 / (e^(2x) + 1): absolute error about 2e-7 (relative error grows only where |tanh| < 1e-6).
+__attribute__((always_inline)) static inline float tanh_vec(float x) { return 1.f - 2.f / (exp_vec(2.f * x) + 1.f); }
+
+// The pixels of lstm_update; FRESH: no state yet (c = i g), EXTRA: add e to c. Templated so that the inner
+// loop has no branch and vectorises.
+template <bool FRESH, bool EXTRA>
+static void lstm_rows(const float* G, float* Cs, float* Hs, const float* E, int64_t pixels, int64_t hd) {
+  at::parallel_for(0, pixels, 256, [&](int64_t begin, int64_t end) {
+    for (int64_t px = begin; px < end; ++px) {
+      const float* __restrict g = G + px * 4 * hd;
+      float* __restrict cc = Cs + px * hd;
+      float* __restrict hh = Hs + px * hd;
+      const float* __restrict e = EXTRA ? E + px * hd : nullptr;
+      #pragma omp simd
+      for (int64_t k = 0; k < hd; ++k) {
+        const float i = sigmoid_vec(g[k]), f = sigmoid_vec(g[hd + k]), o = sigmoid_vec(g[2 * hd + k]);
+        const float gg = tanh_vec(g[3 * hd + k]);
+        float cn = FRESH ? i * gg : f * cc[k] + i * gg;
+        if (EXTRA) cn += e[k];
+        cc[k] = cn;
+        hh[k] = o * tanh_vec(cn);
+      }
+    }
+  });
+}
+
+// The ConvLSTM update of one cell for one plane, in one pass over the gates (instead of seven over
+// channel slices of a channels-last tensor):
+//   i, f, o = sigmoid(gates[..., 0:hd]), sigmoid(gates[..., hd:2hd]), sigmoid(gates[..., 2hd:3hd])
+//   g = tanh(gates[..., 3hd:4hd]);  c = f * c + i * g (c = i * g when there is no state yet) [+ extra]
+//   h = o * tanh(c)
+// gates: (B, H, W, 4 hd) NHWC pre-activations; c: (B, H, W, hd), updated in place (an empty tensor for the
+// first plane: a new c is returned); extra: (B, H, W, hd) added to c (the non-local term) or empty.
+// Returns (h, c), both (B, H, W, hd). Not bit-identical to PyTorch's Sleef functions: within the error of
+// exp_vec above (tests/test_cpu_kernels.py states the tolerance).
+std::vector<torch::Tensor> lstm_update(torch::Tensor gates, torch::Tensor c, torch::Tensor extra) {
+  const int64_t pixels = gates.size(0) * gates.size(1) * gates.size(2), hd = gates.size(3) / 4;
+  TORCH_CHECK(gates.size(3) == 4 * hd, "lstm_update: gate channels must be 4 hd, got ", gates.size(3));
+  const bool fresh = c.numel() == 0, has_extra = extra.numel() > 0;
+  auto h = torch::empty({gates.size(0), gates.size(1), gates.size(2), hd}, gates.options());
+  if (fresh) c = torch::empty_like(h);
+  const float* G = gates.data_ptr<float>();
+  const float* E = has_extra ? extra.data_ptr<float>() : nullptr;
+  float* Cs = c.data_ptr<float>();
+  float* Hs = h.data_ptr<float>();
+  if (fresh)
+    lstm_rows<true, false>(G, Cs, Hs, E, pixels, hd);
+  else if (has_extra)
+    lstm_rows<false, true>(G, Cs, Hs, E, pixels, hd);
+  else
+    lstm_rows<false, false>(G, Cs, Hs, E, pixels, hd);
+  return {h, c};
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("warp_sqdiff", &warp_sqdiff, "warp + squared differences (see above)");
   m.def("weighted_cost", &weighted_cost, "negated view-weighted cost maps (see above)");
+  m.def("lstm_update", &lstm_update, "ConvLSTM pointwise update (see above)");
 }

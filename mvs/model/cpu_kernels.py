@@ -45,8 +45,12 @@ _tried = False
 
 
 def compile_flags() -> list[str]:
-    """-O3, plus AVX2/FMA code (x86-64-v3) where this CPU has them; nothing narrower than the machine's."""
-    flags = ["-O3", "-fopenmp-simd"]
+    """-O3, plus AVX2/FMA code (x86-64-v3) where this CPU has them; nothing narrower than the machine's.
+
+    ``-fno-trapping-math`` lets the compiler turn the clamps of ``exp_vec`` into vector selects; it changes
+    no result (no reassociation, no contraction: the bit-identical kernels stay bit-identical).
+    """
+    flags = ["-O3", "-fopenmp-simd", "-fno-trapping-math"]
     if platform.machine() in ("x86_64", "AMD64") and {"avx2", "fma", "bmi2"} <= cpu_flags():
         flags.append("-march=x86-64-v3")
     return flags
@@ -157,6 +161,45 @@ def weighted_cost(sq: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     if module is None:
         raise RuntimeError(f"the fused CPU kernels are unavailable ({_error})")
     return module.weighted_cost(_ready(sq), _ready(weight))
+
+
+def lstm_update(
+    gates: torch.Tensor, c: torch.Tensor | None, extra: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ConvLSTM update of one cell (``lstm_pointwise`` of :mod:`mvs.model.fast_sweep`) in one pass.
+
+    Sigmoid and tanh use the kernel's own vectorised exp (about 2 ulp), so the result is within about 1e-6
+    of PyTorch's, not bit-identical (``tests/test_cpu_kernels.py``).
+
+    Args:
+        gates: (B, 4 hd, H, W) float32 channels-last pre-activations i, f, o, g.
+        c: (B, hd, H, W) float32 channels-last cell state, updated in place; None for the first plane.
+        extra: (B, hd, H, W) float32 added to the cell state (the non-local term), or None.
+
+    Returns:
+        (h, c): (B, hd, H, W) float32 channels-last each; ``c`` is the argument itself when one was given.
+    """
+    check_shapes([(gates, "B G H W", "gates")]
+                 + [(t, "B hd H W", name) for t, name in ((c, "c"), (extra, "extra")) if t is not None])
+    if gates.shape[1] % 4:
+        raise ValueError(f"lstm_update: gates must have 4 hd channels, got {gates.shape[1]}")
+    module = load()
+    if module is None:
+        raise RuntimeError(f"the fused CPU kernels are unavailable ({_error})")
+    empty = gates.new_empty(0)
+    nhwc = [_nhwc(t) if t is not None else empty for t in (gates, c, extra)]
+    h, c_new = module.lstm_update(*nhwc)
+    if c is not None and c_new.data_ptr() != c.data_ptr():  # c was not channels-last: copy the result back
+        c.copy_(c_new.permute(0, 3, 1, 2))
+        c_new = c
+    else:
+        c_new = c_new.permute(0, 3, 1, 2) if c is None else c
+    return h.permute(0, 3, 1, 2), c_new
+
+
+def _nhwc(x: torch.Tensor) -> torch.Tensor:
+    """The (B, H, W, C) NHWC view of a float32 CPU (B, C, H, W) tensor (a copy unless channels-last)."""
+    return _ready(x.permute(0, 2, 3, 1))
 
 
 def _ready(x: torch.Tensor) -> torch.Tensor:

@@ -18,7 +18,9 @@ logits without gradients, with these changes, none of which alters the maths:
 - the pointwise LSTM updates run in place on preallocated state buffers;
 - on CPU, warping + subtraction of the reference + squaring, and the view-weighted sum over the sources,
   run as the fused kernels of :mod:`mvs.model.cpu_kernels` when they can be compiled (one pass each over
-  the block's squared differences instead of several; bit-identical to the PyTorch ops they replace).
+  the block's squared differences instead of several; bit-identical to the PyTorch ops they replace),
+  and so does each cell's LSTM update (one pass over the gates instead of seven over channel slices; its
+  own vectorised exp puts sigmoid and tanh within about 1e-6 of PyTorch's).
 
 Its arithmetic follows the network's one policy (:mod:`mvs.model.precision`): the same parts in float32.
 
@@ -156,6 +158,21 @@ class _Compiled:
         return self.fn(*args)
 
 
+def _kernel_lstm(
+    gates: torch.Tensor, c: torch.Tensor | None, extra: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`lstm_pointwise` through the fused CPU kernel (float32 gates: bf16 ones are cast first).
+
+    Args:
+        gates: (B, 4 hd, H, W) pre-activations. c: (B, hd, H, W) float32 cell state (updated in place) or
+            None. extra: (B, hd, H, W) float32 non-local term or None.
+
+    Returns:
+        (h, c), each (B, hd, H, W) float32 channels-last.
+    """
+    return cpu_kernels.lstm_update(fp32(gates), c, extra)
+
+
 class _CellState:
     """(h, c) of one cell, updated in place plane after plane. c in float32 (like :class:`ConvLSTMCell`)."""
 
@@ -204,7 +221,8 @@ class FastSweep:
             large images and many sources; it never depends on D).
         fused_kernels: on CPU tensors, warp + squared differences and the view-weighted sum run as the
             fused kernels of :mod:`mvs.model.cpu_kernels` (one pass each instead of several; the same
-            arithmetic). None: when they load (a compiler is there), else the PyTorch ops; True: required
+            arithmetic), and so does each cell's LSTM update (its sigmoid and tanh within about 1e-6 of
+            PyTorch's). None: when they load (a compiler is there), else the PyTorch ops; True: required
             (an error names why they are unavailable); False: never.
     """
 
@@ -404,6 +422,7 @@ class FastSweep:
         s = self.cfg.block_size
         ref_feat = self._fmt(fp32(ref_feat))
         fused = self._use_fused(ref_feat)
+        lstm = self._lstm if self._lstm is not None else (_kernel_lstm if fused else None)
         if fused:  # NHWC copies for the kernels, once per sweep
             ref_nhwc = ref_feat.permute(0, 2, 3, 1).contiguous()
             src_nhwc = fp32(src_feats).permute(0, 1, 3, 4, 2).reshape(B * N, *src_feats.shape[-2:], C).contiguous()
@@ -451,7 +470,7 @@ class FastSweep:
                     a_block = F.conv2d(self._fmt(like(block_state, x0)), fc.w_ab, padding=fc.pad)
             regs = []
             for p in range(Db):
-                logit, h_last = self._step(x0[:, p], states, block_state, a_block, sections)
+                logit, h_last = self._step(x0[:, p], states, block_state, a_block, sections, lstm)
                 if p % 2 == 0:
                     regs.append(h_last)
                 yield start + p, logit
@@ -497,8 +516,9 @@ class FastSweep:
         g_i, g_f = torch.sigmoid(fp32(g)).chunk(2, dim=1)
         return g_i * torch.tanh(fp32(feat)) + g_f * fp32(block_state)
 
-    def _step(self, x0g, states, block_state, a_block, sections):
-        """One plane through the five cells; returns (logit (B, H, W), last hidden state)."""
+    def _step(self, x0g, states, block_state, a_block, sections, lstm):
+        """One plane through the five cells; returns (logit (B, H, W), last hidden state). ``lstm``: the
+        pointwise LSTM update to use (see :meth:`_CellState.update`), None for the eager one."""
         reg = self.model.regularizer
         cells = self.cells
         nl = reg.non_local_cell
@@ -522,7 +542,7 @@ class FastSweep:
             else:
                 g = g.clone()
             e = extra(0, x0g[:, 4 * hd0 :], None) if cells[0].cell.non_local else None
-            h0 = st.update(g, e, self._lstm)
+            h0 = st.update(g, e, lstm)
         outs = [h0]
         with sections("U-Net glue (pool, upsample, head)"):
             x1 = F.max_pool2d(h0, 2)
@@ -542,7 +562,7 @@ class FastSweep:
                 st = states[k]
                 g = cells[k].gates(x_in, st.h)
                 e = extra(k, None, x_in) if cells[k].cell.non_local else None
-                outs.append(st.update(g, e, self._lstm))
+                outs.append(st.update(g, e, lstm))
         with sections("U-Net glue (pool, upsample, head)"):
             logit = reg.head(outs[4])
         return fp32(logit[:, 0]), outs[4]
