@@ -22,6 +22,7 @@ import argparse
 import contextlib
 import hashlib
 import json
+import math
 import os
 import platform
 import resource
@@ -153,6 +154,68 @@ def _estimator(model, num_depth: int, views: int, engine: str, compile: bool = F
     return DepthEstimator(model, InferenceOptions(**kw))
 
 
+class _ConvRecorder:
+    """Records every 2-D convolution of a sweep (shape, memory format, weights, settings) while it runs, then
+    times each distinct one alone: the floor of an engine built on this library's convolutions.
+
+    Used as a context manager around the timed view (the feature net has run before it: only the sweep's
+    convolutions are recorded); :meth:`replay` gives the per-plane figures.
+    """
+
+    def __init__(self) -> None:
+        self.calls: dict[tuple, list] = {}
+
+    def __enter__(self):
+        import torch
+        import torch.nn.functional as F
+
+        self._F, self._orig = F, F.conv2d
+
+        def recording(x, weight, bias=None, stride=1, padding=0, dilation=1, groups=1):
+            cl = x.dim() == 4 and x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
+            key = (tuple(x.shape), x.dtype, cl, id(weight), bias is not None, str(stride), str(padding),
+                   str(dilation), groups)
+            if key in self.calls:
+                self.calls[key][0] += 1
+            else:
+                self.calls[key] = [1, weight, bias, stride, padding, dilation, groups]
+            return self._orig(x, weight, bias, stride, padding, dilation, groups)
+
+        F.conv2d = recording
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._F.conv2d = self._orig
+
+    def replay(self, planes: int) -> dict:
+        """Each recorded convolution timed alone (best of 5, CPU time, random inputs of its shape and
+        memory format): {ms_per_plane, gflop_per_plane, gflops, convs_per_plane, shapes}."""
+        import torch
+
+        total_s, total_flop, shapes = 0.0, 0, []
+        with torch.inference_mode():
+            for key, (count, w, b, stride, padding, dilation, groups) in self.calls.items():
+                shape, dtype, cl = key[0], key[1], key[2]
+                x = torch.randn(shape, dtype=dtype)
+                if cl:
+                    x = x.contiguous(memory_format=torch.channels_last)
+                out = self._orig(x, w, b, stride, padding, dilation, groups)
+                best = math.inf
+                for _ in range(5):
+                    t0 = time.process_time()
+                    self._orig(x, w, b, stride, padding, dilation, groups)
+                    best = min(best, time.process_time() - t0)
+                flop = 2 * out.numel() * (w.shape[1] * w.shape[2] * w.shape[3])
+                total_s += count * best
+                total_flop += count * flop
+                shapes.append({"input": list(shape), "weight": list(w.shape), "calls": count,
+                               "ms": 1e3 * best, "gflops": flop / best / 1e9 if best > 0 else 0.0})
+        return {"ms_per_plane": 1e3 * total_s / planes, "gflop_per_plane": total_flop / planes / 1e9,
+                "gflops": total_flop / total_s / 1e9 if total_s else 0.0,
+                "convs_per_plane": sum(v[0] for v in self.calls.values()) / planes,
+                "shapes": sorted(shapes, key=lambda r: -r["ms"] * r["calls"])}
+
+
 def run_view(spec: dict) -> dict:
     """One whole reference view (after a warm-up), optionally profiled by section, in this process."""
     import numpy as np
@@ -193,6 +256,9 @@ def run_view(spec: dict) -> dict:
             _instrument_reference(model, clock)
             sections = None
         _wrap(inference.OnlineWTA, "update", clock, "online WTA")
+    recorder = _ConvRecorder() if spec.get("conv_floor") else None
+    if recorder is not None:
+        recorder.__enter__()
     if spec.get("count_flops"):
         from torch.utils.flop_counter import FlopCounterMode
 
@@ -211,6 +277,8 @@ def run_view(spec: dict) -> dict:
     cpu, wall = (time.process_time() - t0) / refs, (time.perf_counter() - w0) / refs
     if clock.counter is not None:
         clock.counter.__exit__(None, None, None)
+    if recorder is not None:
+        recorder.__exit__(None, None, None)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     out = {"cpu_seconds": cpu, "seconds": wall, "feature_cpu_seconds": feat_cpu, "feature_seconds": feat_wall,
            "peak_mib": peak, "added_mib": peak - before, "sections": clock.cpu, "flops": clock.flops,
@@ -223,6 +291,8 @@ def run_view(spec: dict) -> dict:
             fstep = clock.flops.pop("_unet step")
             clock.flops["U-Net glue (pool, upsample, head)"] = fstep - sum(
                 clock.flops.get(f"cell {k}", 0) for k in range(5))
+    if recorder is not None:
+        out["conv_floor"] = recorder.replay(spec["num_depth"])
     if spec.get("save"):
         np.savez(spec["save"], depth=result.depth, confidence=result.confidence,
                  gt=gt if gt is not None else np.zeros(0))
@@ -324,6 +394,9 @@ def do_profile(args) -> dict:
         out["new_compiled"] = {"ms_per_plane": 1e3 * res["cpu_seconds"] / args.profile_planes,
                                "compile_seconds": res["warmup_seconds"], "compiled": res["compiled"]}
         print(f"profile new+compile: {out['new_compiled']}", flush=True)
+    # The convolutions of the new engine's sweep, each timed alone: the floor of any engine built on them.
+    out["conv_floor"] = sub({**common, "engine": "new", "conv_floor": True, "profile": False}, args.base)["conv_floor"]
+    print(f"profile conv floor: {out['conv_floor']['ms_per_plane']:.1f} ms/plane", flush=True)
     out["peak_after"] = sub({"mode": "peak", "threads": args.threads}, None)
     return out
 

@@ -225,3 +225,28 @@ def test_the_cache_holds_one_whole_extension_and_is_reused(tmp_path) -> None:
 def _pythonpath() -> str:
     here = os.path.dirname(os.path.abspath(__file__))
     return os.pathsep.join([os.path.dirname(here), here, os.environ.get("PYTHONPATH", "")])
+
+
+@needs_kernels
+def test_view_weight_tail_is_the_network_after_its_first_convolution() -> None:
+    torch.manual_seed(5)
+    model = build_model(NR2Config()).eval()
+    vw = model.view_weight
+    with torch.no_grad():  # trained-like affine maps and a bias, not the initial ones
+        for n in (vw.norm_in, vw.res_norm1, vw.res_norm2):
+            n.weight.uniform_(0.5, 1.5)
+            n.bias.uniform_(-0.3, 0.3)
+        vw.conv_out.bias.fill_(0.2)
+    sq = (torch.rand(6, model.cfg.feature_channels, 13, 17) * 3).contiguous(memory_format=torch.channels_last)
+    fs = FastSweep(model, fused_kernels=False)
+    with torch.no_grad():
+        expected = fs._view_weight(sq)
+        exact = vw.double()(sq.double())
+        vw.float()
+        got = cpu_kernels.view_weight_tail(vw.conv_in(sq), vw)
+    assert got.shape == expected.shape == (6, 1, 13, 17)
+    torch.testing.assert_close(got, expected, rtol=0, atol=1e-5)
+    assert (got.double() - exact).abs().max() <= (expected.double() - exact).abs().max() + 1e-6
+    vw.res_norm1.eps = 1e-3
+    with pytest.raises(ValueError, match="GroupNorms"), torch.no_grad():
+        cpu_kernels.view_weight_tail(vw.conv_in(sq), vw)

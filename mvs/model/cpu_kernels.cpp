@@ -7,6 +7,7 @@
 // All tensors are float32 and contiguous; "NHWC" means channels innermost.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -197,8 +198,102 @@ std::vector<torch::Tensor> lstm_update(torch::Tensor gates, torch::Tensor c, tor
   return {h, c};
 }
 
+// GroupNorm statistics -> the per-channel (scale, shift) that normalise and apply the affine map, as
+// group_norm_nhwc of mvs/model/fast_sweep.py computes them: sums in double, biased variance clamped at 0.
+static void gn_affine(const double* s1, const double* s2, int64_t count, int64_t C, int64_t G, double eps,
+                      const float* gamma, const float* beta, float* scale, float* shift) {
+  const int64_t per = C / G;
+  for (int64_t g = 0; g < G; ++g) {
+    double a = 0, b = 0;
+    for (int64_t k = 0; k < per; ++k) a += s1[g * per + k], b += s2[g * per + k];
+    const double n = double(count * per), mean = a / n, var = std::max(b / n - mean * mean, 0.0);
+    const double rstd = 1.0 / std::sqrt(var + eps);
+    for (int64_t k = 0; k < per; ++k) {
+      const int64_t c = g * per + k;
+      scale[c] = float(rstd * double(gamma[c]));
+      shift[c] = float(-mean * rstd * double(gamma[c]) + double(beta[c]));
+    }
+  }
+}
+
+// The view-weight network after its first convolution (mvs/model/cost.py, ViewWeightNet), per image:
+//   a = relu(GN0(x));  b = relu(GN1(W1 a));  z = relu(a + GN2(W2 b));  out = sigmoid(w_out . z + b_out)
+// x: (M, H, W, C) NHWC output of conv_in; w1, w2: (C, C) 1x1 weights; w_out: (C,); gn: (3, 2, C) gamma and
+// beta of the three GroupNorms (G groups, eps). Returns (M, H, W). The GroupNorms need whole-image
+// statistics, so each image takes four passes over its C channels (the later ones recompute the earlier
+// stages instead of storing them): a few bytes a pixel instead of the dozen full tensors of the ops.
+template <int C>
+static void view_weight_image(const float* xm, int64_t HW, const float* W1, const float* W2, const float* WO,
+                              float bo, const float* GN, int64_t G, double eps, float* om) {
+  constexpr int64_t CHUNK = 512;  // pixels summed in float before the double accumulators
+  float sc[3][C], sh[3][C];
+  for (int stage = 0; stage < 4; ++stage) {
+    double s1[C], s2[C];
+    for (int c = 0; c < C; ++c) s1[c] = s2[c] = 0.0;
+    for (int64_t p0 = 0; p0 < HW; p0 += CHUNK) {
+      const int64_t p1 = std::min(HW, p0 + CHUNK);
+      float t1[C], t2[C];
+      for (int c = 0; c < C; ++c) t1[c] = t2[c] = 0.f;
+      #pragma omp simd reduction(+ : t1[:C], t2[:C])
+      for (int64_t p = p0; p < p1; ++p) {
+        float a[C], y[C], v[C];
+        for (int c = 0; c < C; ++c) v[c] = xm[p * C + c];
+        if (stage >= 1) {
+          for (int c = 0; c < C; ++c) a[c] = std::max(v[c] * sc[0][c] + sh[0][c], 0.f);
+          for (int o = 0; o < C; ++o) {
+            float t = 0.f;
+            for (int c = 0; c < C; ++c) t += W1[o * C + c] * a[c];
+            v[o] = t;
+          }
+        }
+        if (stage >= 2) {
+          for (int c = 0; c < C; ++c) y[c] = std::max(v[c] * sc[1][c] + sh[1][c], 0.f);
+          for (int o = 0; o < C; ++o) {
+            float t = 0.f;
+            for (int c = 0; c < C; ++c) t += W2[o * C + c] * y[c];
+            v[o] = t;
+          }
+        }
+        if (stage == 3) {
+          float t = bo;
+          for (int c = 0; c < C; ++c) t += WO[c] * std::max(a[c] + (v[c] * sc[2][c] + sh[2][c]), 0.f);
+          om[p] = sigmoid_vec(t);
+        } else {
+          for (int c = 0; c < C; ++c) t1[c] += v[c], t2[c] += v[c] * v[c];
+        }
+      }
+      for (int c = 0; c < C; ++c) s1[c] += t1[c], s2[c] += t2[c];
+    }
+    if (stage < 3) gn_affine(s1, s2, HW, C, G, eps, GN + stage * 2 * C, GN + stage * 2 * C + C, sc[stage], sh[stage]);
+  }
+}
+
+torch::Tensor view_weight_tail(torch::Tensor x, torch::Tensor w1, torch::Tensor w2, torch::Tensor w_out,
+                               double b_out, torch::Tensor gn, int64_t G, double eps) {
+  const int64_t M = x.size(0), HW = x.size(1) * x.size(2), C = x.size(3);
+  TORCH_CHECK((C == 4 || C == 8) && C % G == 0, "view_weight_tail: 4 or 8 channels in G groups, got ", C, ", ", G);
+  auto out = torch::empty({M, x.size(1), x.size(2)}, x.options());
+  const float* X = x.data_ptr<float>();
+  const float* W1 = w1.data_ptr<float>();
+  const float* W2 = w2.data_ptr<float>();
+  const float* WO = w_out.data_ptr<float>();
+  const float* GN = gn.data_ptr<float>();
+  float* O = out.data_ptr<float>();
+  const float bo = float(b_out);
+  at::parallel_for(0, M, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t m = begin; m < end; ++m) {
+      if (C == 4)
+        view_weight_image<4>(X + m * HW * C, HW, W1, W2, WO, bo, GN, G, eps, O + m * HW);
+      else
+        view_weight_image<8>(X + m * HW * C, HW, W1, W2, WO, bo, GN, G, eps, O + m * HW);
+    }
+  });
+  return out;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("warp_sqdiff", &warp_sqdiff, "warp + squared differences (see above)");
   m.def("weighted_cost", &weighted_cost, "negated view-weighted cost maps (see above)");
   m.def("lstm_update", &lstm_update, "ConvLSTM pointwise update (see above)");
+  m.def("view_weight_tail", &view_weight_tail, "view-weight network after conv_in (see above)");
 }

@@ -197,6 +197,37 @@ def lstm_update(
     return h.permute(0, 3, 1, 2), c_new
 
 
+def view_weight_tail(x: torch.Tensor, net) -> torch.Tensor:
+    """The view-weight network after its first convolution, in four passes per image.
+
+    ``relu(GN(x))``, the residual block of two 1x1 convolutions with GroupNorms, the 1x1 output convolution
+    and the sigmoid of :class:`mvs.model.cost.ViewWeightNet`; GroupNorm statistics in float64 like
+    :func:`mvs.model.fast_sweep.group_norm_nhwc` (within about 1e-6 of the ops, ``tests/test_cpu_kernels.py``).
+
+    Args:
+        x: (M, C, H, W) float32 output of ``net.conv_in`` (channels-last avoids a copy), C <= 16.
+        net: the :class:`~mvs.model.cost.ViewWeightNet`.
+
+    Returns:
+        (M, 1, H, W) float32 view weights in (0, 1).
+    """
+    check_shapes([(x, "M C H W", "x")])
+    module = load()
+    if module is None:
+        raise RuntimeError(f"the fused CPU kernels are unavailable ({_error})")
+    norms = (net.norm_in, net.res_norm1, net.res_norm2)
+    if len({(n.num_groups, n.eps) for n in norms}) != 1 or not all(n.affine for n in norms):
+        raise ValueError("view_weight_tail: the three GroupNorms must share groups and eps, with affine maps")
+    C = x.shape[1]
+    gn = torch.stack([torch.stack([n.weight, n.bias]) for n in norms]).detach().float().contiguous()  # (3, 2, C)
+    w1 = net.res1.weight.detach().float().reshape(C, C).contiguous()
+    w2 = net.res2.weight.detach().float().reshape(C, C).contiguous()
+    w_out = net.conv_out.weight.detach().float().reshape(C).contiguous()
+    b_out = float(net.conv_out.bias.detach()[0]) if net.conv_out.bias is not None else 0.0
+    out = module.view_weight_tail(_nhwc(x), w1, w2, w_out, b_out, gn, norms[0].num_groups, norms[0].eps)
+    return out.unsqueeze(1)
+
+
 def _nhwc(x: torch.Tensor) -> torch.Tensor:
     """The (B, H, W, C) NHWC view of a float32 CPU (B, C, H, W) tensor (a copy unless channels-last)."""
     return _ready(x.permute(0, 2, 3, 1))

@@ -20,7 +20,9 @@ logits without gradients, with these changes, none of which alters the maths:
   run as the fused kernels of :mod:`mvs.model.cpu_kernels` when they can be compiled (one pass each over
   the block's squared differences instead of several; bit-identical to the PyTorch ops they replace),
   and so does each cell's LSTM update (one pass over the gates instead of seven over channel slices; its
-  own vectorised exp puts sigmoid and tanh within about 1e-6 of PyTorch's).
+  own vectorised exp puts sigmoid and tanh within about 1e-6 of PyTorch's), and so does the view-weight
+  network after its first convolution (GroupNorms, 1x1 convolutions, sigmoid: four passes over 4 channels
+  instead of a dozen ops over full tensors; within about 1e-5).
 
 Its arithmetic follows the network's one policy (:mod:`mvs.model.precision`): the same parts in float32.
 
@@ -221,9 +223,10 @@ class FastSweep:
             large images and many sources; it never depends on D).
         fused_kernels: on CPU tensors, warp + squared differences and the view-weighted sum run as the
             fused kernels of :mod:`mvs.model.cpu_kernels` (one pass each instead of several; the same
-            arithmetic), and so does each cell's LSTM update (its sigmoid and tanh within about 1e-6 of
-            PyTorch's). None: when they load (a compiler is there), else the PyTorch ops; True: required
-            (an error names why they are unavailable); False: never.
+            arithmetic), and so do each cell's LSTM update (its sigmoid and tanh within about 1e-6 of
+            PyTorch's) and the view-weight network after its first convolution (within about 1e-5).
+            None: when they load (a compiler is there), else the PyTorch ops; True: required (an error
+            names why they are unavailable); False: never.
     """
 
     def __init__(
@@ -341,7 +344,8 @@ class FastSweep:
 
     def _fused_warp_cost(self, src_nhwc, ref_nhwc, src_feats, src_P_ref, planes, B, N, H, W, sections):
         """:meth:`warp` + :meth:`cost` of a chunk of planes through the fused kernels: (B p, C, H, W)
-        channels-last negated cost maps, equal to the PyTorch ops' to the bit."""
+        channels-last negated cost maps (warping and the weighted sum equal to the PyTorch ops' to the bit,
+        the view weights within about 1e-5: :func:`cpu_kernels.view_weight_tail`)."""
         p, C = planes.shape[1], src_nhwc.shape[-1]
         with sections("warping"):  # with the kernels, this also subtracts the reference and squares
             with precision.geometry_region(src_feats.device.type):
@@ -350,7 +354,7 @@ class FastSweep:
             del grid_n
         with sections("cost map + view weights"):
             sq = sq6.view(B * N * p, H, W, C).permute(0, 3, 1, 2)  # channels-last (B N p, C, H, W)
-            weight = fp32(self._view_weight(sq)).reshape(B, N, p, H, W)
+            weight = fp32(self._view_weight(sq, fused=True)).reshape(B, N, p, H, W)
             total = cpu_kernels.weighted_cost(sq6, weight)  # (B, p, H, W, C)
             return total.view(B * p, H, W, C).permute(0, 3, 1, 2)
 
@@ -380,11 +384,14 @@ class FastSweep:
         total = total.div_(N).neg_()  # (B, Db, C, H, W)
         return total.view(B * Db, C, H, W) if not self.channels_last else _as4(total)
 
-    def _view_weight(self, sq: torch.Tensor) -> torch.Tensor:
-        """:class:`ViewWeightNet` with its GroupNorms as :func:`group_norm_nhwc` in channels-last."""
+    def _view_weight(self, sq: torch.Tensor, fused: bool = False) -> torch.Tensor:
+        """:class:`ViewWeightNet` with its GroupNorms as :func:`group_norm_nhwc` in channels-last; ``fused``:
+        everything after its first convolution as the CPU kernel :func:`cpu_kernels.view_weight_tail`."""
         vw = self.model.view_weight
         gn = group_norm_nhwc if self.channels_last else _gn
         with precision.cost_region(sq.device.type):
+            if fused and vw.conv_in.out_channels in (4, 8):
+                return cpu_kernels.view_weight_tail(fp32(vw.conv_in(sq)), vw)
             x = torch.relu_(gn(vw.conv_in(sq), vw.norm_in))
             y = torch.relu_(gn(vw.res1(x), vw.res_norm1))
             x = torch.relu_(x.add_(gn(vw.res2(y), vw.res_norm2)))
