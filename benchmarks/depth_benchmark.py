@@ -36,6 +36,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 DATA = ROOT / "docs" / "benchmarks_data"
 CHECKPOINT = ROOT / "mvs" / "weights" / "nr2net.pt"
+# The weights shipped before 2026-12-16 (`git show 733e82a:mvs/weights/nr2net.pt`): the baseline commit's
+# network loads them (it has a head bias the shipped network dropped), so side-by-side runs use them.
+OLD_WEIGHTS_SHA256 = "828de6dd91a4d81cc023b21f1ebead0a0278026349a4ccd4dffaee5834496bed"
 # The stage names of mvs.model.fast_sweep.SECTION_NAMES between the feature net and the WTA, written out
 # rather than imported: this script also runs against a baseline checkout that has no fast_sweep module.
 # tests/test_benchmark_sections.py keeps the two lists equal.
@@ -368,9 +371,9 @@ def sub(spec: dict, base: Path | None) -> dict:
 
 def do_profile(args) -> dict:
     common = {"width": 320, "height": 256, "views": args.views, "threads": args.threads,
-              "checkpoint": str(CHECKPOINT), "num_depth": args.profile_planes, "profile": True}
+              "checkpoint": str(args.checkpoint), "num_depth": args.profile_planes, "profile": True}
     out = {"machine": machine(), "threads": args.threads, "planes": args.profile_planes, "views": args.views,
-           "checkpoint_sha256": checkpoint_sha256()}
+           "checkpoint_sha256": checkpoint_sha256(args.checkpoint)}
     out["peak"] = sub({"mode": "peak", "threads": args.threads}, None)
     for engine in ("base", "new"):
         out[engine] = sub({**common, "engine": engine}, args.base)
@@ -404,7 +407,7 @@ def do_profile(args) -> dict:
 def do_compare(args) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="nr2_cmp_"))
     common = {"width": 320, "height": 256, "views": args.views, "threads": args.threads, "synthetic": True,
-              "checkpoint": str(CHECKPOINT), "num_depth": args.compare_depth}
+              "checkpoint": str(args.checkpoint), "num_depth": args.compare_depth}
     runs = []
     partial = DATA / "compare_runs.json"
     for rep in range(args.reps):
@@ -433,7 +436,8 @@ def do_compare(args) -> dict:
             "repeat_identical": bool(np.array_equal(np.load(tmp / "new0.npz")["depth"],
                                                     np.load(tmp / f"new{args.reps - 1}.npz")["depth"]))}
     out = {"machine": machine(), "threads": args.threads, "views": args.views, "D": args.compare_depth,
-           "runs": runs, "agreement": same, "quality": quality, "checkpoint_sha256": checkpoint_sha256()}
+           "runs": runs, "agreement": same, "quality": quality,
+           "checkpoint_sha256": checkpoint_sha256(args.checkpoint)}
     if "new_bf16" in saved:  # bf16 against the fp32 maps of the same engine (the stated tolerance)
         c = saved["new_bf16"]
         rel16 = np.abs(c["depth"] - b["depth"]) / b["depth"]
@@ -457,7 +461,7 @@ def do_scale(args) -> dict:
             full = (w * h <= 160 * 128 and d != 256) or (w * h <= 320 * 256 and d <= 64)
             planes = d if full else args.scale_planes
             res = sub({"width": w, "height": h, "views": args.views, "threads": args.threads, "engine": "new",
-                       "checkpoint": str(CHECKPOINT), "num_depth": planes}, None)
+                       "checkpoint": str(args.checkpoint), "num_depth": planes}, None)
             per_plane = (res["cpu_seconds"]) / planes
             rows.append({"size": f"{w}x{h}", "D": d, "planes_run": planes, "full": full,
                          "cpu_s_per_view": res["feature_cpu_seconds"] + res["cpu_seconds"] * d / planes,
@@ -508,8 +512,8 @@ def _svg_plot(rows: list[dict], path: Path) -> None:
     path.write_text("\n".join(parts) + "\n")
 
 
-def checkpoint_sha256() -> str:
-    return hashlib.sha256(CHECKPOINT.read_bytes()).hexdigest()
+def checkpoint_sha256(path: Path = CHECKPOINT) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def _weights_note(data: dict | None) -> str:
@@ -519,8 +523,14 @@ def _weights_note(data: dict | None) -> str:
         return ("The runs below used the weights shipped before 2026-12-16's step-190 weights (`git show "
                 "733e82a:mvs/weights/nr2net.pt`): the speed does not depend on the weights; the depth figures "
                 "against the ground truth do.")
-    which = "the shipped weights" if sha == checkpoint_sha256() else "weights that are no longer the shipped ones"
-    return f"The runs below used {which} (SHA-256 {sha[:12]})."
+    if sha == checkpoint_sha256():
+        return f"The runs below used the shipped weights (SHA-256 {sha[:12]})."
+    if sha == OLD_WEIGHTS_SHA256:
+        return (f"The runs below used the weights shipped before 2026-12-16's step-190 weights (SHA-256 {sha[:12]}, "
+                "`git show 733e82a:mvs/weights/nr2net.pt`), which the baseline engine can load (the shipped ones "
+                "have no head bias, which the baseline's network requires): the speed does not depend on the "
+                "weights; the depth figures against the ground truth do.")
+    return f"The runs below used weights that are not the shipped ones (SHA-256 {sha[:12]})."
 
 
 def render() -> str:
@@ -561,9 +571,9 @@ def render() -> str:
                   f"{', '.join(f'{x:.2f}' for x in ratios)}); wall time {med['base'][1]:.1f} s -> "
                   f"{med['new'][1]:.1f} s "
                   f"({med['base'][1] / med['new'][1]:.2f}x). The issue's target, 5x, is not reached: the profile "
-                  "below shows the floor (the counted convolution FLOPs alone at the measured matmul peak leave "
-                  "room for about 6x over the baseline only if every stage, the memory-bound warping and cost "
-                  "maps included, ran at 100 % of peak) and where the remaining time is.", "",
+                  "below shows the floors (the counted convolution FLOPs at the measured matmul peak, and the "
+                  "network's own convolutions each timed alone at this library's speed) and where the remaining "
+                  "time is.", "",
                   f"Same depth maps: relative depth difference max {ag['max_rel_depth']:.1e}, median "
                   f"{ag['median_rel_depth']:.1e}, {100 * ag['share_rel_below_1e-4']:.2f} % of pixels within 1e-4; "
                   f"confidence difference max {ag['max_abs_confidence']:.1e}. Against the ground truth: abs_rel "
@@ -647,6 +657,31 @@ def render() -> str:
                   "at most "
                   f"{tot['base'] / (1e3 * allf['new'] / pk['matmul_gflops']):.1f}x faster than the baseline's "
                   f"{tot['base']:.0f} ms per plane on this machine.", ""]
+        if "conv_floor" in prof:
+            cf = prof["conv_floor"]
+            room = tot["base"] / cf["ms_per_plane"]
+            verdict = (f"5x ({tot['base'] / 5:.0f} ms per plane) lies below this floor: it is out of reach on this "
+                       "machine for any engine built on this library's convolutions, even one whose every other "
+                       "stage took no time" if room < 5 else
+                       f"5x ({tot['base'] / 5:.0f} ms per plane) lies above this floor")
+            lines += [f"Floor of the library's convolutions: every convolution of the new engine's sweep "
+                      f"({cf['convs_per_plane']:.1f} calls per plane: their shapes, memory formats and weights) "
+                      "recorded during a sweep, then each timed alone in a loop (best of 5, CPU time): "
+                      f"**{cf['ms_per_plane']:.0f} ms per plane** for {cf['gflop_per_plane']:.2f} GFLOP "
+                      f"({cf['gflops']:.0f} GFLOP/s, {100 * cf['gflops'] / pk['matmul_gflops']:.0f} % of the matmul "
+                      "peak: the network's convolutions have 4 to 144 input and 1 to 80 output channels, too few "
+                      "for the library to reach its peak). With everything else free (warping, cost maps, the "
+                      "LSTM updates, the attention's elementwise work), a view could be at most "
+                      f"{room:.1f}x faster than the baseline; {verdict}. The new engine stands at "
+                      f"{tot['new']:.0f} ms per plane, {tot['new'] / cf['ms_per_plane']:.2f}x its floor "
+                      f"(the other {tot['new'] - cf['ms_per_plane']:.0f} ms: the memory-bound stages and the "
+                      "pointwise work).", "",
+                      "| convolution (input -> weight) | calls per plane | ms per call alone | GFLOP/s |",
+                      "|---|---|---|---|"]
+            for r in cf["shapes"][:8]:
+                lines.append(f"| {'x'.join(map(str, r['input']))} -> {'x'.join(map(str, r['weight']))} | "
+                             f"{r['calls'] / n:.3g} | {r['ms']:.1f} | {r['gflops']:.0f} |")
+            lines.append("")
     if prof and "new_refs2_ms_per_plane" in prof:
         lines += [f"Batching references: one reference per sweep {prof['new_refs1_ms_per_plane']:.1f} ms per plane, "
                   "two "
@@ -708,6 +743,9 @@ def main() -> None:
     ap.add_argument("--pause-pid-file", type=Path, default=None,
                     help="pause the process of this pid file (SIGSTOP/SIGCONT) during each A B pair and each mode")
     ap.add_argument("--scale-planes", type=int, default=16, help="planes timed per prefix row of --scale")
+    ap.add_argument("--checkpoint", type=Path, default=CHECKPOINT,
+                    help="weights of every run (default: the shipped ones; --base needs weights its network loads, "
+                         "e.g. `git show 733e82a:mvs/weights/nr2net.pt > old.pt`)")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one:
