@@ -65,14 +65,24 @@ def rss_mib() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
+def _cpu_name(m: dict) -> str:
+    """The CPU of a recorded machine, with its vector ISA when recorded."""
+    return f"{m['cpu']} ({m['isa']})" if "isa" in m else m["cpu"]
+
+
 def machine() -> dict:
     import torch
 
     cpu = "unknown"
     with contextlib.suppress(OSError, StopIteration):
         cpu = next(ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name"))
+    from mvs.model.precision import cpu_flags, cpu_has_bf16
+
+    flags = cpu_flags()
+    isa = next((name for name, flag in (("AVX-512", "avx512f"), ("AVX2", "avx2")) if flag in flags), "no AVX2")
     return {"cpu": cpu, "cores": os.cpu_count(), "torch": torch.__version__, "python": platform.python_version(),
-            "loadavg": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+            "loadavg": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "isa": isa, "native_bf16": cpu_has_bf16()}
 
 
 # ---------------------------------------------------------------- inside a subprocess
@@ -543,15 +553,18 @@ def render() -> str:
              "Written by `benchmarks/depth_benchmark.py` from the measurements in `docs/benchmarks_data/`.",
              "Baseline = the engine at commit 3aa222e (main before issue 10), loaded from a `git worktree` of it",
              "in the same benchmark run; new = this checkout (`InferenceOptions(engine=\"fast\")`, the default).",
-             "Both run the shipped checkpoint, fp32, the same inputs and the same number of threads. CPU s is the",
+             "Both run the same checkpoint, fp32, the same inputs and the same number of threads. CPU s is the",
              "process CPU time (the machine is shared; CPU time is far less sensitive to other load than wall",
-             "time, and with one thread it is the engine's own op time). " + _weights_note(cmp or prof), ""]
+             "time, and with one thread it is the engine's own op time). " + _weights_note(cmp or prof), "",
+             "The machines differ from session to session (an AMD EPYC with AVX2 only, an Intel Xeon with AVX-512",
+             "and AMX-BF16): compare figures within one run only. The earlier run on the Xeon, with bf16, is kept",
+             "in [benchmarks_xeon_amx.md](benchmarks_xeon_amx.md).", ""]
     if cmp:
         m = cmp["machine"]
         runs = cmp["runs"]
         lines += [f"## Side by side: 320x256, D = {cmp['D']}, {cmp['views'] - 1} sources, fp32, "
                   f"{cmp['threads']} thread(s)", "",
-                  f"Machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']}, {m['date']}; load average "
+                  f"Machine: {_cpu_name(m)}, {m['cores']} cores, torch {m['torch']}, {m['date']}; load average "
                   f"(1 min) before: {m['loadavg'][0]:.1f}. Runs interleaved A B A B; synthetic scene (seed 3000000, "
                   "object) so the depth maps can be scored against the ground truth.", "",
                   "| run | engine | s / view (wall) | CPU s / view | load (1 min) | peak MiB |",
@@ -588,7 +601,9 @@ def render() -> str:
             bases = [r for r in runs if r["engine"] == "base"]
             ratios16 = [a["cpu_seconds"] / b["cpu_seconds"]
                         for a, b in zip(bases, [r for r in runs if r["engine"] == "new_bf16"], strict=True)]
-            lines += [f"**bf16 (what `precision=auto` picks on this CPU, which has native bf16): "
+            native = cmp["machine"].get("native_bf16", True)
+            lines += [("**bf16 (what `precision=auto` picks on this CPU, which has native bf16): " if native else
+                       "**bf16 (this CPU has no native bf16, so `precision=auto` picks fp32 here): ") +
                       f"{med['base'][0] / med['new_bf16'][0]:.2f}x in CPU time per view against the fp32 baseline** "
                       f"(median {med['base'][0]:.1f} s -> {med['new_bf16'][0]:.1f} s; pairwise "
                       f"{', '.join(f'{x:.2f}' for x in ratios16)}; "
@@ -605,7 +620,7 @@ def render() -> str:
         b16 = "new_bf16" in prof
         lines += [f"## Profile: where a view's time goes (320x256, {prof['views'] - 1} sources, fp32, "
                   f"{prof['threads']} thread(s))", "",
-                  f"Machine: {m['cpu']}, {m['cores']} cores, load average (1 min) {m['loadavg'][0]:.1f}. "
+                  f"Machine: {_cpu_name(m)}, {m['cores']} cores, load average (1 min) {m['loadavg'][0]:.1f}. "
                   f"Command: `benchmarks/depth_benchmark.py --profile`. The first {n} planes of a sweep "
                   f"({n // 8} blocks; every stage's cost per plane is constant along a streaming sweep), CPU ms "
                   "per plane; the feature net per view. Peak of this machine, timed in the same run: matmul "
@@ -695,7 +710,7 @@ def render() -> str:
         m = scale["machine"]
         lines += [f"## Scale: image size and D (new engine, fp32, {scale['views'] - 1} sources, {scale['threads']} "
                   "thread(s))", "",
-                  f"Machine: {m['cpu']}, load average (1 min) {m['loadavg'][0]:.1f}. CPU s / view = feature net of "
+                  f"Machine: {_cpu_name(m)}, load average (1 min) {m['loadavg'][0]:.1f}. CPU s / view = feature net of "
                   "the view + D x the per-plane cost. Rows marked 'prefix' time the first planes of the sweep "
                   "and scale by D (the per-plane cost is constant in a streaming sweep; the full rows show it); "
                   "their peak memory is that of the prefix run, which is the full run's: nothing grows with D.",
