@@ -658,39 +658,54 @@ def render() -> str:
             f = sum(prof[e + "_flops"].get(s, 0) for s in RECURRENT) / 8
             rec[e] = (f / 1e9, f / t / 1e9 if t else 0.0)
         allf = {e: sum(prof[e + "_flops"].values()) / 8 / 1e9 for e in ("base", "new")}
+        # The machine's peak: the best of the large matmul and the large convolution, before and after (the
+        # first timing of a run can be low while the clock ramps up).
+        peak = max(pk["matmul_gflops"], pk["conv_gflops"], prof["peak_after"]["matmul_gflops"],
+                   prof["peak_after"]["conv_gflops"])
+        # Per-plane times of whole views (the side-by-side, when it ran with the same threads and views): the
+        # profile's first planes also pay the first touch of the sweep's memory, which a whole view amortises.
+        same = cmp and cmp["threads"] == prof["threads"] and cmp["views"] == prof["views"]
+        if same:
+            per_plane = {e: 1e3 * statistics.median(r["cpu_seconds"] for r in cmp["runs"] if r["engine"] == e)
+                         / cmp["D"] for e in ("base", "new")}
+            source = f"a whole view of the side-by-side above (D = {cmp['D']})"
+        else:
+            per_plane, source = {"base": tot["base"], "new": tot["new"]}, "the profile's planes"
         lines += ["", f"Recurrent part (cell 0 input gates, the five cells, U-Net glue): {rec['new'][0]:.2f} GFLOP per "
                   f"plane; achieved {rec['base'][1]:.0f} GFLOP/s (baseline) and {rec['new'][1]:.0f} GFLOP/s (new) = "
-                  f"{100 * rec['base'][1] / pk['matmul_gflops']:.0f} % and "
-                  f"{100 * rec['new'][1] / pk['matmul_gflops']:.0f} % "
-                  f"of the measured matmul peak. The whole plane: {allf['new']:.2f} GFLOP counted "
+                  f"{100 * rec['base'][1] / peak:.0f} % and {100 * rec['new'][1] / peak:.0f} % "
+                  f"of the machine's measured peak ({peak:.0f} GFLOP/s, the best of the large matmul and "
+                  f"convolution above). The whole plane: {allf['new']:.2f} GFLOP counted "
                   f"(convolutions and matmuls; the elementwise work of warping, cost maps and gates is not counted) "
                   f"-> {allf['new'] / (tot['new'] / 1e3):.0f} GFLOP/s overall (new). Dispatch and Python cost per "
                   f"plane, measured as the same sweep at 16x16 where the kernels are negligible: "
-                  f"{prof['base_tiny_plane_ms']:.1f} ms (baseline), {prof['new_tiny_plane_ms']:.1f} ms (new).",
-                  "", f"Floor at this peak: {allf['new']:.2f} GFLOP per plane at {pk['matmul_gflops']:.0f} GFLOP/s is "
-                  f"{1e3 * allf['new'] / pk['matmul_gflops']:.0f} ms per plane, so even a perfect engine would be "
-                  "at most "
-                  f"{tot['base'] / (1e3 * allf['new'] / pk['matmul_gflops']):.1f}x faster than the baseline's "
-                  f"{tot['base']:.0f} ms per plane on this machine.", ""]
+                  f"{prof['base_tiny_plane_ms']:.1f} ms (baseline), {prof['new_tiny_plane_ms']:.1f} ms (new).", "",
+                  f"Per plane in {source}: baseline {per_plane['base']:.0f} ms, new {per_plane['new']:.0f} ms "
+                  f"(the profile's first {n} planes: {tot['base']:.0f} and {tot['new']:.0f} ms, which include the "
+                  "first touch of the sweep's memory). The floors below are against these figures.", "",
+                  f"Floor at this peak: {allf['new']:.2f} GFLOP per plane at {peak:.0f} GFLOP/s is "
+                  f"{1e3 * allf['new'] / peak:.0f} ms per plane, so even a perfect engine would be at most "
+                  f"{per_plane['base'] / (1e3 * allf['new'] / peak):.1f}x faster than the baseline's "
+                  f"{per_plane['base']:.0f} ms per plane on this machine.", ""]
         if "conv_floor" in prof:
             cf = prof["conv_floor"]
-            room = tot["base"] / cf["ms_per_plane"]
-            verdict = (f"5x ({tot['base'] / 5:.0f} ms per plane) lies below this floor: it is out of reach on this "
-                       "machine for any engine built on this library's convolutions, even one whose every other "
-                       "stage took no time" if room < 5 else
-                       f"5x ({tot['base'] / 5:.0f} ms per plane) lies above this floor")
+            room = per_plane["base"] / cf["ms_per_plane"]
+            verdict = (f"5x ({per_plane['base'] / 5:.0f} ms per plane) lies below this floor: it is out of reach on "
+                       "this machine for any engine built on this library's convolutions, even one whose every "
+                       "other stage took no time" if room < 5 else
+                       f"5x ({per_plane['base'] / 5:.0f} ms per plane) lies above this floor")
             lines += [f"Floor of the library's convolutions: every convolution of the new engine's sweep "
                       f"({cf['convs_per_plane']:.1f} calls per plane: their shapes, memory formats and weights) "
                       "recorded during a sweep, then each timed alone in a loop (best of 5, CPU time): "
                       f"**{cf['ms_per_plane']:.0f} ms per plane** for {cf['gflop_per_plane']:.2f} GFLOP "
-                      f"({cf['gflops']:.0f} GFLOP/s, {100 * cf['gflops'] / pk['matmul_gflops']:.0f} % of the matmul "
-                      "peak: the network's convolutions have 4 to 144 input and 1 to 80 output channels, too few "
-                      "for the library to reach its peak). With everything else free (warping, cost maps, the "
-                      "LSTM updates, the attention's elementwise work), a view could be at most "
-                      f"{room:.1f}x faster than the baseline; {verdict}. The new engine stands at "
-                      f"{tot['new']:.0f} ms per plane, {tot['new'] / cf['ms_per_plane']:.2f}x its floor "
-                      f"(the other {tot['new'] - cf['ms_per_plane']:.0f} ms: the memory-bound stages and the "
-                      "pointwise work).", "",
+                      f"({cf['gflops']:.0f} GFLOP/s, {100 * cf['gflops'] / peak:.0f} % of the peak: the two "
+                      "slowest have few output channels per input, 4 and 80 outputs over 32 inputs, see the table). "
+                      "With everything else free (warping, cost maps, the LSTM updates, the attention's elementwise "
+                      f"work), a view could be at most **{room:.1f}x** faster than the baseline; {verdict}. The new "
+                      f"engine stands at {per_plane['new']:.0f} ms per plane, "
+                      f"{per_plane['new'] / cf['ms_per_plane']:.2f}x its floor (the other "
+                      f"{per_plane['new'] - cf['ms_per_plane']:.0f} ms: the memory-bound stages and the pointwise "
+                      "work).", "",
                       "| convolution (input -> weight) | calls per plane | ms per call alone | GFLOP/s |",
                       "|---|---|---|---|"]
             for r in cf["shapes"][:8]:
