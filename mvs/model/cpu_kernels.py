@@ -2,10 +2,13 @@
 
 Two stages of a plane make several passes over the block's squared feature differences, a
 (B N P, C, H, W) tensor that does not fit any cache: warping (``grid_sample``), subtraction of the
-reference and squaring, and later the view-weighted sum over the sources. The kernels do each in one
-pass, with the same arithmetic term for term (``tests/test_cpu_kernels.py`` compares them bit for bit
-with the PyTorch ops). :class:`mvs.model.fast_sweep.FastSweep` uses them on CPU tensors when they load,
-and the PyTorch ops otherwise.
+reference and squaring, and later the view-weighted sum over the sources. :func:`warp_sqdiff` and
+:func:`weighted_cost` do each in one pass, with the same arithmetic term for term
+(``tests/test_cpu_kernels.py`` compares them bit for bit with the PyTorch ops). Two more replace chains
+of small elementwise ops: :func:`lstm_update`, each cell's LSTM update in one pass over its gates (its own
+vectorised exp: within 1e-6 of PyTorch's sigmoid and tanh), and :func:`view_weight_tail`, the view-weight
+network after its first convolution (within 1e-5). :class:`mvs.model.fast_sweep.FastSweep` uses them on
+CPU tensors when they load, and the PyTorch ops otherwise.
 
 They are compiled with ``torch.utils.cpp_extension`` (a C++ compiler and ninja are needed: Debian's
 ``g++`` and ``ninja-build``; 30 s to a minute, once per machine) into a private temporary folder, then
