@@ -222,6 +222,20 @@ static void gn_affine(const double* s1, const double* s2, int64_t count, int64_t
 // beta of the three GroupNorms (G groups, eps). Returns (M, H, W). The GroupNorms need whole-image
 // statistics, so each image takes four passes over its C channels (the later ones recompute the earlier
 // stages instead of storing them): a few bytes a pixel instead of the dozen full tensors of the ops.
+// normed = relu(in * scale + shift) (a GroupNorm's affine map, then ReLU); out = Wm normed (a 1x1 conv,
+// Wm: (C, C) row-major). out may alias in.
+template <int C>
+__attribute__((always_inline)) static inline void norm_relu_matvec(const float* in, const float* scale,
+                                                                   const float* shift, const float* Wm,
+                                                                   float* normed, float* out) {
+  for (int c = 0; c < C; ++c) normed[c] = std::max(in[c] * scale[c] + shift[c], 0.f);
+  for (int o = 0; o < C; ++o) {
+    float t = 0.f;
+    for (int c = 0; c < C; ++c) t += Wm[o * C + c] * normed[c];
+    out[o] = t;
+  }
+}
+
 template <int C>
 static void view_weight_image(const float* xm, int64_t HW, const float* W1, const float* W2, const float* WO,
                               float bo, const float* GN, int64_t G, double eps, float* om) {
@@ -238,22 +252,8 @@ static void view_weight_image(const float* xm, int64_t HW, const float* W1, cons
       for (int64_t p = p0; p < p1; ++p) {
         float a[C], y[C], v[C];
         for (int c = 0; c < C; ++c) v[c] = xm[p * C + c];
-        if (stage >= 1) {
-          for (int c = 0; c < C; ++c) a[c] = std::max(v[c] * sc[0][c] + sh[0][c], 0.f);
-          for (int o = 0; o < C; ++o) {
-            float t = 0.f;
-            for (int c = 0; c < C; ++c) t += W1[o * C + c] * a[c];
-            v[o] = t;
-          }
-        }
-        if (stage >= 2) {
-          for (int c = 0; c < C; ++c) y[c] = std::max(v[c] * sc[1][c] + sh[1][c], 0.f);
-          for (int o = 0; o < C; ++o) {
-            float t = 0.f;
-            for (int c = 0; c < C; ++c) t += W2[o * C + c] * y[c];
-            v[o] = t;
-          }
-        }
+        if (stage >= 1) norm_relu_matvec<C>(v, sc[0], sh[0], W1, a, v);  // a = relu(GN0(x)), v = W1 a
+        if (stage >= 2) norm_relu_matvec<C>(v, sc[1], sh[1], W2, y, v);  // b = relu(GN1(W1 a)), v = W2 b
         if (stage == 3) {
           float t = bo;
           for (int c = 0; c < C; ++c) t += WO[c] * std::max(a[c] + (v[c] * sc[2][c] + sh[2][c]), 0.f);
