@@ -89,3 +89,26 @@ def test_config_files_in_the_repository_parse() -> None:
     base = TrainConfig.from_file(root / "train_baseline.toml")
     assert full.model.non_local and not base.model.non_local
     assert full.with_overrides(model_non_local=False) == base
+
+
+def test_a_plane_count_range_draws_d_per_step_reproducibly(tmp_path, monkeypatch) -> None:
+    import mvs.training.trainer as trainer_module
+
+    seen: list[int] = []
+    real = trainer_module.batch_depths
+    monkeypatch.setattr(trainer_module, "batch_depths",
+                        lambda batch, num_depth, device: seen.append(num_depth) or real(batch, num_depth, device))
+    cfg = TINY.with_overrides(num_depth=6, num_depth_max=12, steps=6, val_every=100)
+    Trainer(cfg, tmp_path / "a", tmp_path / "cache").run()
+    first = list(seen)
+    train, val = first[:6], first[6:]  # the run ends with a validation, at num_depth
+    assert all(6 <= d <= 12 for d in train) and len(set(train)) > 1
+    assert val and set(val) == {6}
+    seen.clear()
+    Trainer(cfg, tmp_path / "b", tmp_path / "cache").run()
+    assert seen == first  # the run's seed decides the draws
+    seen.clear()
+    Trainer(TINY.with_overrides(val_every=100), tmp_path / "c", tmp_path / "cache").run()
+    assert set(seen) == {TINY.num_depth}
+    with pytest.raises(ConfigError, match="num_depth_max"):
+        TrainConfig(num_depth=48, num_depth_max=32)

@@ -29,6 +29,9 @@ class TrainConfig:
         num_views: N, images per sample (reference + N-1 sources).
         num_depth: D, depth planes per sample, uniform in inverse depth (deliberately fewer than a reconstruction's
             :data:`mvs.params.NUM_DEPTH`: training samples are small and the weights do not depend on D).
+        num_depth_max: 0 for D = ``num_depth`` at every step; otherwise each step draws D uniformly from
+            ``num_depth .. num_depth_max`` (a curriculum over the planes per disparity: the network is tuned
+            to the spacing it was trained at, docs/MODEL.md; validation keeps ``num_depth``).
         scene_views: views rendered per generated scene (samples pick a reference and sources among them).
         kinds: scene kinds, cycled by seed.
         train_seed: first training seed; scene seeds are train_seed + k, k < pool_size.
@@ -63,6 +66,7 @@ class TrainConfig:
     size: tuple[int, int] = (80, 64)
     num_views: int = 3
     num_depth: int = 48
+    num_depth_max: int = 0
     scene_views: int = 5
     kinds: tuple[str, ...] = KINDS
     train_seed: int = 0
@@ -101,6 +105,8 @@ class TrainConfig:
         for name in ("steps", "batch_size", "num_depth", "pool_size", "val_every", "checkpoint_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.num_depth_max and self.num_depth_max < self.num_depth:
+            raise ConfigError(f"num_depth_max ({self.num_depth_max}) must be 0 or >= num_depth ({self.num_depth})")
         for name in ("photo_share", "photometric", "dark_background"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"{name} must be a probability in [0, 1], got {getattr(self, name)}")

@@ -171,13 +171,22 @@ class Trainer:
             f.write(json.dumps(record) + "\n")
 
     # -- steps -------------------------------------------------------------------------------------
+    def step_num_depth(self) -> int:
+        """D of the next step: ``num_depth``, or a draw from ``num_depth .. num_depth_max`` (the run's RNG,
+        so resumed runs draw the same; a run without the range draws nothing and keeps its data stream)."""
+        cfg = self.cfg
+        if not cfg.num_depth_max or cfg.num_depth_max == cfg.num_depth:
+            return cfg.num_depth
+        return int(self.rng.integers(cfg.num_depth, cfg.num_depth_max + 1))
+
     def train_step(self) -> StepStats:
         cfg = self.cfg
         start = time.perf_counter()
         self.model.train()
         seeds = self.rng.integers(cfg.pool_size, size=cfg.batch_size) + cfg.train_seed
         batch = make_batch([self.cache.get(int(s)) for s in seeds], cfg, self.rng)
-        depths = batch_depths(batch, cfg.num_depth, self.device)
+        num_depth = self.step_num_depth()
+        depths = batch_depths(batch, num_depth, self.device)
         images = standardize_images(batch.images.to(self.device))
         gt = batch.gt_depth.to(self.device)
         with autocast(self.device, self.precision):
