@@ -16,13 +16,13 @@ logits without gradients, with these changes, none of which alters the maths:
 - the attention gate's block-state term ``W_a,B * B(t-1)`` is computed once per block instead of once
   per plane (B(t-1) only changes at block ends);
 - the pointwise LSTM updates run in place on preallocated state buffers;
-- on CPU, warping + subtraction of the reference + squaring, and the view-weighted sum over the sources,
-  run as the fused kernels of :mod:`mvs.model.cpu_kernels` when they can be compiled (one pass each over
-  the block's squared differences instead of several; bit-identical to the PyTorch ops they replace),
-  and so does each cell's LSTM update (one pass over the gates instead of seven over channel slices; its
-  own vectorised exp puts sigmoid and tanh within about 1e-6 of PyTorch's), and so does the view-weight
-  network after its first convolution (GroupNorms, 1x1 convolutions, sigmoid: four passes over 4 channels
-  instead of a dozen ops over full tensors; within about 1e-5).
+- on CPU, when they can be compiled, the fused kernels of :mod:`mvs.model.cpu_kernels` run: warping +
+  subtraction of the reference + squaring, and the view-weighted sum over the sources (one pass each over
+  the block's squared differences instead of several; bit-identical to the PyTorch ops they replace);
+  each cell's LSTM update (one pass over the gates instead of seven over channel slices; its own
+  vectorised exp puts sigmoid and tanh within about 1e-6 of PyTorch's); the view-weight network after its
+  first convolution (GroupNorms, 1x1 convolutions, sigmoid: four passes over 4 channels instead of a dozen
+  ops over full tensors; within about 1e-5).
 
 Its arithmetic follows the network's one policy (:mod:`mvs.model.precision`): the same parts in float32.
 
