@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from mvs.fusion.consistency import reprojection_errors, source_stack
-from mvs.fusion.fuse import _world_points
+from mvs.fusion.fuse import world_points
 from mvs.geometry import relative_projection
 from mvs.io.layout import depth_camera, view_files
 from mvs.io.pfm import read_pfm
@@ -120,7 +120,7 @@ def main() -> None:
             kept += len(pix)
             good += int((x["err"][pix] < 0.01).sum())
             if len(pix):
-                pts.append(_world_points(cams[r], torch.from_numpy(pix), torch.from_numpy(fused[pix]).float(), size))
+                pts.append(world_points(cams[r], torch.from_numpy(pix), torch.from_numpy(fused[pix]).float(), size))
         e = point_errors(np.concatenate(pts) if pts else np.zeros((0, 3)), gt_points)
         lines.append(f"{name} | {kept} | {100 * good / max(kept, 1):.1f} | {100 * e.precision:.1f} | "
                      f"{100 * e.recall:.1f} | {e.fscore:.3f}")
@@ -136,11 +136,11 @@ def main() -> None:
     X = np.concatenate([features(x) for x in views])
     y = np.concatenate([x["err"] < 0.01 for x in views]).astype(np.float64)
     model = fit_logistic(X, y)
-    scores = [model(features(x)) for x in views]
+    for x in views:
+        x["score"] = model(features(x))
     for t in (0.5, 0.6, 0.7, 0.8):
         def learned(x: dict, t: float = t) -> tuple[np.ndarray, np.ndarray]:
-            s = scores[next(k for k, v in enumerate(views) if v is x)]
-            keep = s > t
+            keep = x["score"] > t
             return keep, (x["psi"] < 2) & (x["phi"] < 0.01) & keep[:, None]
         score(f"logistic filter fitted on this scene (in-sample), score > {t}", learned)
     if args.out:

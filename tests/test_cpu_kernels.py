@@ -243,10 +243,31 @@ def test_view_weight_tail_is_the_network_after_its_first_convolution() -> None:
         expected = fs._view_weight(sq)
         exact = vw.double()(sq.double())
         vw.float()
-        got = cpu_kernels.view_weight_tail(vw.conv_in(sq), vw)
+        got = cpu_kernels.view_weight_tail(vw.conv_in(sq), cpu_kernels.ViewWeightTail.of(vw))
     assert got.shape == expected.shape == (6, 1, 13, 17)
     torch.testing.assert_close(got, expected, rtol=0, atol=1e-5)
     assert (got.double() - exact).abs().max() <= (expected.double() - exact).abs().max() + 1e-6
     vw.res_norm1.eps = 1e-3
-    with pytest.raises(ValueError, match="GroupNorms"), torch.no_grad():
-        cpu_kernels.view_weight_tail(vw.conv_in(sq), vw)
+    with pytest.raises(ValueError, match="GroupNorms"):
+        cpu_kernels.ViewWeightTail.of(vw)
+
+
+@needs_kernels
+def test_fast_sweep_packs_the_view_weight_tail_once_and_on_refresh() -> None:
+    torch.manual_seed(6)
+    model = build_model(NR2Config()).eval()
+    vw = model.view_weight
+    sq = (torch.rand(4, model.cfg.feature_channels, 9, 11) * 3).contiguous(memory_format=torch.channels_last)
+    fs = FastSweep(model)
+    with torch.no_grad():
+        before = fs._view_weight(sq, fused=True)
+        vw.conv_out.bias.fill_(0.7)  # a new bias is seen only after refresh (the pack is a copy)
+        torch.testing.assert_close(fs._view_weight(sq, fused=True), before, rtol=0, atol=0)
+        fs.refresh()
+        after = fs._view_weight(sq, fused=True)
+        torch.testing.assert_close(after, FastSweep(model, fused_kernels=False)._view_weight(sq), rtol=0, atol=1e-5)
+        assert not torch.allclose(after, before)
+        vw.res_norm2.eps = 1e-3  # GroupNorms the kernel cannot take: the sweep falls back to the ops
+        fs.refresh()
+        assert fs._vw_tail is None
+        torch.testing.assert_close(fs._view_weight(sq, fused=True), fs._view_weight(sq), rtol=0, atol=0)

@@ -140,8 +140,17 @@ def _fuse_reference(
     return torch.cat(kept_pixels), torch.cat(kept_depths), valid, mean_conf
 
 
-def _world_points(cam: Camera, pixels: torch.Tensor, depth: torch.Tensor, size: tuple[int, int]) -> np.ndarray:
-    """(K, 3) float32 world points of flat pixel indices (K,) at depths (K,) in an image of size (H, W)."""
+def world_points(cam: Camera, pixels: torch.Tensor, depth: torch.Tensor, size: tuple[int, int]) -> np.ndarray:
+    """World points of chosen pixels of one view at given depths.
+
+    Args:
+        cam: the view's camera (K at the depth map's resolution).
+        pixels: (K,) flat pixel indices (``v * W + u``) of an image of ``size`` (H, W).
+        depth: (K,) their metric depths.
+
+    Returns:
+        (K, 3) float32 world points (back-projected in float64: scenes far from the origin keep their precision).
+    """
     depth_map = torch.zeros(size[0] * size[1], dtype=torch.float64)
     depth_map[pixels] = depth.double()
     world = backproject(
@@ -207,7 +216,7 @@ def fuse_views(
         sources = list(pairs[ref])[: params.num_src]
         kept, fused, valid, mean_conf = _fuse_reference(ref, depths, conf, cameras, sources, params, device)
         kept = kept.cpu()
-        points.append(_world_points(cameras[ref], kept, fused.cpu(), size))
+        points.append(world_points(cameras[ref], kept, fused.cpu(), size))
         colours.append(image.reshape(-1, 3)[kept.numpy()].astype(np.uint8))
         view_index.append(np.full(len(kept), ref, dtype=np.int32))
         stats.append(

@@ -29,6 +29,7 @@ import sys
 import tempfile
 import threading
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
 
@@ -200,7 +201,51 @@ def lstm_update(
     return h.permute(0, 3, 1, 2), c_new
 
 
-def view_weight_tail(x: torch.Tensor, net) -> torch.Tensor:
+@dataclass(frozen=True)
+class ViewWeightTail:
+    """The parameters of the view-weight network after its first convolution, packed for :func:`view_weight_tail`.
+
+    Built once per set of weights (:meth:`of`; :meth:`mvs.model.fast_sweep.FastSweep.refresh` keeps one), not
+    once per block of planes.
+
+    Attributes:
+        gn: (3, 2, C) the GroupNorms' affine maps (weight, bias) of ``norm_in``, ``res_norm1``, ``res_norm2``.
+        w1, w2: (C, C) the residual block's 1x1 convolutions. w_out: (C,) the output 1x1 convolution.
+        b_out: its bias (0 without one). groups, eps: the GroupNorms' shared groups and epsilon.
+    """
+
+    gn: torch.Tensor
+    w1: torch.Tensor
+    w2: torch.Tensor
+    w_out: torch.Tensor
+    b_out: float
+    groups: int
+    eps: float
+
+    @classmethod
+    def of(cls, net) -> ViewWeightTail:
+        """Pack a :class:`~mvs.model.cost.ViewWeightNet`'s parameters (a copy: later changes of the
+        network need a new pack).
+
+        Raises:
+            ValueError: its three GroupNorms differ in groups or eps, or one has no affine map.
+        """
+        norms = (net.norm_in, net.res_norm1, net.res_norm2)
+        if len({(n.num_groups, n.eps) for n in norms}) != 1 or not all(n.affine for n in norms):
+            raise ValueError("view_weight_tail: the three GroupNorms must share groups and eps, with affine maps")
+        C = net.res1.weight.shape[0]
+        return cls(
+            gn=torch.stack([torch.stack([n.weight, n.bias]) for n in norms]).detach().float().contiguous(),
+            w1=net.res1.weight.detach().float().reshape(C, C).contiguous(),
+            w2=net.res2.weight.detach().float().reshape(C, C).contiguous(),
+            w_out=net.conv_out.weight.detach().float().reshape(C).contiguous(),
+            b_out=float(net.conv_out.bias.detach()[0]) if net.conv_out.bias is not None else 0.0,
+            groups=norms[0].num_groups,
+            eps=float(norms[0].eps),
+        )
+
+
+def view_weight_tail(x: torch.Tensor, tail: ViewWeightTail) -> torch.Tensor:
     """The view-weight network after its first convolution, in four passes per image.
 
     ``relu(GN(x))``, the residual block of two 1x1 convolutions with GroupNorms, the 1x1 output convolution
@@ -209,25 +254,16 @@ def view_weight_tail(x: torch.Tensor, net) -> torch.Tensor:
 
     Args:
         x: (M, C, H, W) float32 output of ``net.conv_in`` (channels-last avoids a copy), C <= 16.
-        net: the :class:`~mvs.model.cost.ViewWeightNet`.
+        tail: the network's packed parameters (:meth:`ViewWeightTail.of`), C matching ``x``.
 
     Returns:
         (M, 1, H, W) float32 view weights in (0, 1).
     """
-    check_shapes([(x, "M C H W", "x")])
+    check_shapes([(x, "M C H W", "x"), (tail.w1, "C C", "tail.w1")])
     module = load()
     if module is None:
         raise RuntimeError(f"the fused CPU kernels are unavailable ({_error})")
-    norms = (net.norm_in, net.res_norm1, net.res_norm2)
-    if len({(n.num_groups, n.eps) for n in norms}) != 1 or not all(n.affine for n in norms):
-        raise ValueError("view_weight_tail: the three GroupNorms must share groups and eps, with affine maps")
-    C = x.shape[1]
-    gn = torch.stack([torch.stack([n.weight, n.bias]) for n in norms]).detach().float().contiguous()  # (3, 2, C)
-    w1 = net.res1.weight.detach().float().reshape(C, C).contiguous()
-    w2 = net.res2.weight.detach().float().reshape(C, C).contiguous()
-    w_out = net.conv_out.weight.detach().float().reshape(C).contiguous()
-    b_out = float(net.conv_out.bias.detach()[0]) if net.conv_out.bias is not None else 0.0
-    out = module.view_weight_tail(_nhwc(x), w1, w2, w_out, b_out, gn, norms[0].num_groups, norms[0].eps)
+    out = module.view_weight_tail(_nhwc(x), tail.w1, tail.w2, tail.w_out, tail.b_out, tail.gn, tail.groups, tail.eps)
     return out.unsqueeze(1)
 
 

@@ -272,6 +272,13 @@ class FastSweep:
         """Rebuild the fused weights from the model's current parameters."""
         for c in self.cells:
             c.refresh()
+        vw = self.model.view_weight
+        self._vw_tail = None  # the fused kernel's packed view-weight parameters, where its shapes allow it
+        if vw.conv_in.out_channels in (4, 8):
+            try:
+                self._vw_tail = cpu_kernels.ViewWeightTail.of(vw)
+            except ValueError:
+                pass  # GroupNorms the kernel does not handle: the PyTorch ops run instead
         att = self.model.attention
         if att is not None:
             # The gate convolution reads the raw maps flattened c-major ((c, s) -> c * S + s); here they
@@ -390,8 +397,8 @@ class FastSweep:
         vw = self.model.view_weight
         gn = group_norm_nhwc if self.channels_last else _gn
         with precision.cost_region(sq.device.type):
-            if fused and vw.conv_in.out_channels in (4, 8):
-                return cpu_kernels.view_weight_tail(fp32(vw.conv_in(sq)), vw)
+            if fused and self._vw_tail is not None:
+                return cpu_kernels.view_weight_tail(fp32(vw.conv_in(sq)), self._vw_tail)
             x = torch.relu_(gn(vw.conv_in(sq), vw.norm_in))
             y = torch.relu_(gn(vw.res1(x), vw.res_norm1))
             x = torch.relu_(x.add_(gn(vw.res2(y), vw.res_norm2)))
