@@ -100,13 +100,23 @@ class OnlineWTA:
         if self.max is None:
             raise ValueError("OnlineWTA.result() before any update()")
         conf = torch.exp(self.max - self.lse)
-        r = self.radius
+        return self.index, conf, self.lse, self.refined_index()
+
+    def refined_index(self, radius: int | None = None) -> torch.Tensor:
+        """(B, H, W) fractional plane index: the probability-weighted mean over the winner and its ``radius``
+        neighbours on each side (None: the refinement radius; any radius up to the kept window's, so one pass
+        can compare several)."""
+        if self.max is None:
+            raise ValueError("OnlineWTA.refined_index() before any update()")
+        r = self.radius if radius is None else radius
+        if not 0 <= r <= self._r:
+            raise ConfigError(f"refinement radius must be in 0..{self._r} (the kept window), got {r}")
         if r == 0:
-            return self.index, conf, self.lse, self.index.float()
+            return self.index.float()
         prob = self._window_prob(r)  # exp(-inf) = 0 for absent neighbours
         offsets = torch.arange(-r, r + 1, device=prob.device, dtype=prob.dtype).view(1, -1, 1, 1)
         frac = (prob * offsets).sum(1) / prob.sum(1).clamp(min=1e-12)
-        return self.index, conf, self.lse, self.index.float() + frac
+        return self.index.float() + frac
 
     def mass(self) -> torch.Tensor:
         """(B, H, W) probability mass of the winner and its ``mass_radius`` neighbours on each side."""
@@ -253,8 +263,20 @@ class DepthEstimator:
         for v in view_ids:
             self._features.pop(v, None)
 
-    def stream(self, ref_id: int, src_ids: Sequence[int]) -> Iterator[tuple[int, torch.Tensor]]:
-        """The raw per-plane logits (k, (1, H, W)) of a reference view, for tests and analysis."""
+    def stream(
+        self, ref_id: int, src_ids: Sequence[int], engine: str | None = None
+    ) -> Iterator[tuple[int, torch.Tensor]]:
+        """The raw per-plane logits (k, (1, H, W)) of a reference view, for tests and analysis.
+
+        ``engine``: "fast" or "reference" (None: the options' engine); the two agree within float rounding.
+        Sources of different sizes go through the reference engine (the fast one sweeps them as one batch).
+        """
+        engine = engine or self.options.engine
+        if engine not in ENGINES:
+            raise ConfigError(f"engine must be one of {ENGINES}, got {engine!r}")
+        if engine == "fast" and len({self._images[s].shape for s in src_ids}) == 1:
+            yield from self._fast_logits([ref_id], [list(src_ids)], None)
+            return
         ref = self._cameras[ref_id]
         transforms = [
             torch.from_numpy(relative_projection(self._cameras[s], ref)).float().unsqueeze(0).to(self.device)
@@ -322,7 +344,7 @@ class DepthEstimator:
     def _estimate_reference(self, ref_id: int, src_ids: list[int]) -> DepthResult:
         start = time.perf_counter()
         wta = self._wta()
-        for _, logit in self.stream(ref_id, src_ids):
+        for _, logit in self.stream(ref_id, src_ids, engine="reference"):
             wta.update(logit)
         depth, conf = self._finish(wta, self.hypotheses(ref_id))
         return DepthResult(
@@ -335,24 +357,33 @@ class DepthEstimator:
         self, ref_ids: list[int], src_ids: list[list[int]], sections: Sections | None
     ) -> list[DepthResult]:
         start = time.perf_counter()
+        wta = self._wta()
+        for _, logit in self._fast_logits(ref_ids, src_ids, sections):
+            wta.update(logit)
+        with torch.inference_mode():
+            depth, conf = self._finish(wta, torch.cat([self.hypotheses(r) for r in ref_ids]))
+        seconds = (time.perf_counter() - start) / len(ref_ids)
+        depth = depth.cpu().numpy().astype(np.float32)
+        conf = conf.float().cpu().numpy().astype(np.float32)
+        return [DepthResult(depth=depth[b], confidence=conf[b], seconds=seconds) for b in range(len(ref_ids))]
+
+    def _fast_logits(
+        self, ref_ids: list[int], src_ids: list[list[int]], sections: Sections | None
+    ) -> Iterator[tuple[int, torch.Tensor]]:
+        """(k, (B, H, W)) logits of plane k of B references swept together by the fast engine."""
+        if self._fast is None:
+            raise ConfigError("the fast engine is off (InferenceOptions.engine='reference')")
         depths = torch.cat([self.hypotheses(r) for r in ref_ids])  # (B, D)
         transforms = torch.stack([
             torch.stack([torch.from_numpy(relative_projection(self._cameras[s], self._cameras[r])).float()
                          for s in srcs])
             for r, srcs in zip(ref_ids, src_ids, strict=True)
         ]).to(self.device)  # (B, N, 4, 4)
-        wta = self._wta()
         kwargs = {} if sections is None else {"sections": sections}
         with torch.inference_mode(), autocast(self.device, self.precision):
             ref_feat = torch.cat([self.features(r) for r in ref_ids])
             src_feat = torch.stack([torch.cat([self.features(s) for s in srcs]) for srcs in src_ids])
-            for _, logit in self._fast.sweep(ref_feat, src_feat, transforms, depths, **kwargs):
-                wta.update(logit)
-            depth, conf = self._finish(wta, depths)
-        seconds = (time.perf_counter() - start) / len(ref_ids)
-        depth = depth.cpu().numpy().astype(np.float32)
-        conf = conf.float().cpu().numpy().astype(np.float32)
-        return [DepthResult(depth=depth[b], confidence=conf[b], seconds=seconds) for b in range(len(ref_ids))]
+            yield from self._fast.sweep(ref_feat, src_feat, transforms, depths, **kwargs)
 
 
 def select_sources(sources: Sequence[tuple[int, float]], available: Mapping[int, object], num_src: int) -> list[int]:

@@ -109,6 +109,12 @@ def test_online_wta_equals_full_softmax_on_random_logits() -> None:
     near = ((ks - index.unsqueeze(1)).abs() <= 2).float()
     expected = (prob * near * ks).sum(1) / (prob * near).sum(1)
     assert torch.allclose(refined, expected, atol=1e-5)
+    for r in (0, 1):  # smaller radii from the same kept window
+        near = ((ks - index.unsqueeze(1)).abs() <= r).float()
+        expected = (prob * near * ks).sum(1) / (prob * near).sum(1)
+        assert torch.allclose(wta.refined_index(r), expected, atol=1e-5)
+    with pytest.raises(ConfigError, match="0..2"):
+        wta.refined_index(3)
 
 
 def test_online_wta_does_not_overflow() -> None:
@@ -133,7 +139,9 @@ def test_streaming_estimator_equals_full_volume_softmax() -> None:
     est = DepthEstimator(model, InferenceOptions(num_depth=11, precision="fp32", device="cpu", refine_radius=0))
     for v, tx in enumerate((0.0, -0.2, 0.3)):
         est.add_view(v, rng.integers(0, 255, (16, 24, 3), dtype=np.uint8), _camera(tx))
-    streamed = torch.stack([logit for _, logit in est.stream(0, [1, 2])], dim=1)
+    streamed = torch.stack([logit for _, logit in est.stream(0, [1, 2], engine="reference")], dim=1)
+    fast = torch.stack([logit for _, logit in est.stream(0, [1, 2])], dim=1)  # the options' engine: fast
+    assert torch.allclose(fast, streamed, atol=1e-5)
     images = torch.stack([torch.from_numpy(est._images[v]).permute(2, 0, 1) for v in (0, 1, 2)]).unsqueeze(0)
     from mvs.geometry import relative_projection
 

@@ -1,0 +1,111 @@
+"""The sub-plane refinement's radius, measured: the figures of several radii from one network pass per view.
+
+The refined depth is the probability-weighted mean plane index over the winning plane and its r neighbours
+on each side (:class:`mvs.inference.OnlineWTA`; r = 0 is the plain argmax). One sweep per reference view (the
+fast engine, the service's) feeds one winner-take-all that keeps the widest window; every radius up to it is
+read from that window and scored against the ground truth as ``nr2 evaluate`` scores (every pixel with ground
+truth; a hole is an error of 100 %). Reference view 0 of every scene with its best sources from ``pair.txt``;
+figures per kind are means over scenes, as in ``scripts/eval_by_kind.py``.
+
+Usage:
+    python scripts/refine_radius.py --scenes data_cache/eval_320x256 --num-depth 192 \
+        --radii 0 1 2 3 4 6 8 --json docs/eval/refine_radius_320x256.json
+The JSON is rewritten after every scene and scenes already in it are skipped, so a stopped run resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mvs.evaluation import _read_gt, find_scenes
+from mvs.inference import DepthEstimator, InferenceOptions, OnlineWTA, index_to_depth, select_sources
+from mvs.metrics.scores import depth_scores, resample_gt
+from mvs.model.checkpoint import load_model
+from mvs.scene import load_scene, prepare_view
+
+COLUMNS = (("abs_rel_capped", "abs rel capped %"), ("within_1", "< 1 %"), ("within_2", "< 2 %"),
+           ("within_5", "< 5 %"), ("within_10", "< 10 %"))
+
+
+def scene_figures(model, folder: Path, radii: list[int], options: InferenceOptions, max_dim: int) -> dict:
+    """{radius: figures} of reference view 0 of one scene, from one sweep."""
+    scene = load_scene(folder)
+    ref = scene.view_ids[0]
+    est = DepthEstimator(model, options)
+    sources = select_sources(scene.view(ref).sources, scene.views, options.num_src)
+    for v in [ref, *sources]:
+        est.add_view(v, *prepare_view(scene, v, max_dim))
+    wta = OnlineWTA(max(radii))
+    for _, logit in est.stream(ref, sources):
+        wta.update(logit)
+    gt, gt_cam = _read_gt(scene, ref)
+    planes = est.hypotheses(ref)
+    out = {}
+    for r in radii:
+        depth = index_to_depth(wta.refined_index(r), planes)[0].cpu().numpy()
+        h, w = depth.shape
+        out[str(r)] = depth_scores(depth, resample_gt(gt, gt_cam, est.camera(ref), (w, h))).figures()
+    return out
+
+
+def table(results: dict[str, dict], radii: list[int]) -> list[str]:
+    """Markdown rows: per kind and overall, one row per radius (means over scenes, %)."""
+    groups: dict[str, list[dict]] = defaultdict(list)
+    for name, figures in results.items():
+        groups[name.split("_")[0]].append(figures)
+        groups["all"].append(figures)
+    lines = ["| kind | radius | scenes | " + " | ".join(h for _, h in COLUMNS) + " |",
+             "|---|---|---|" + "---|" * len(COLUMNS)]
+    for kind in sorted(groups, key=lambda k: (k == "all", k)):
+        for r in radii:
+            rows = [f[str(r)] for f in groups[kind]]
+            cells = " | ".join(f"{100 * np.mean([row[c] for row in rows]):.2f}" for c, _ in COLUMNS)
+            lines.append(f"| {kind} | {r} | {len(rows)} | {cells} |")
+    return lines
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", type=Path, nargs="+", required=True, help="scene folders or folders of them")
+    ap.add_argument("--checkpoint", type=Path, default=None, help="default: the shipped weights")
+    ap.add_argument("--num-depth", type=int, default=192)
+    ap.add_argument("--num-src", type=int, default=4)
+    ap.add_argument("--max-dim", type=int, default=640)
+    ap.add_argument("--radii", type=int, nargs="+", default=[0, 1, 2, 3, 4, 6, 8])
+    ap.add_argument("--precision", default="fp32")
+    ap.add_argument("--json", type=Path, default=None, help="per-scene figures (rewritten after every scene)")
+    args = ap.parse_args()
+    radii = sorted(set(args.radii))
+    if radii[0] < 0:
+        ap.error(f"--radii must be >= 0, got {radii[0]}")
+    model, _ = load_model(args.checkpoint)
+    options = InferenceOptions(num_depth=args.num_depth, num_src=args.num_src, precision=args.precision)
+    done: dict = {}
+    if args.json is not None and args.json.exists():
+        saved = json.loads(args.json.read_text())
+        if saved.get("radii") == radii and saved.get("num_depth") == args.num_depth:
+            done = saved["scenes"]
+    for folder in find_scenes(args.scenes):
+        if folder.name in done:
+            continue
+        start = time.perf_counter()
+        done[folder.name] = scene_figures(model, folder, radii, options, args.max_dim)
+        print(f"{folder.name}: {time.perf_counter() - start:.0f} s", flush=True)
+        if args.json is not None:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            payload = {"checkpoint": str(args.checkpoint or "shipped"), "num_depth": args.num_depth,
+                       "num_src": args.num_src, "precision": args.precision, "radii": radii, "scenes": done}
+            args.json.write_text(json.dumps(payload, indent=1) + "\n")
+    print("\n".join(table(done, radii)))
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    main()
