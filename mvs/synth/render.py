@@ -1,6 +1,6 @@
 """Ray-cast rendering of a synthetic world: exact z-depth and a shaded linear-radiance image per view.
 
-One primary ray per pixel centre (open3d ``RaycastingScene``, Embree) gives the ground-truth depth:
+One primary ray per pixel centre (:mod:`mvs.synth.raycast`: Embree, or PyTorch) gives the ground-truth depth:
 the ray directions have a camera-frame z component of 1, so ``t_hit`` times that component (1) is
 the metric z-depth along the optical axis. Shading: procedural albedo at the hit point, Lambertian
 diffuse from directional and point lights with ray-traced shadows, a hemisphere ambient term and an
@@ -16,12 +16,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 
 from mvs.check import check_shape, check_shapes, require
 from mvs.errors import ConfigError
 from mvs.synth.cameras import camera_rays
 from mvs.synth.noise import fbm
+from mvs.synth.raycast import RayScene
 from mvs.synth.shapes import Geometry
 from mvs.synth.textures import Material, albedo
 
@@ -30,7 +30,6 @@ MISS = -1
 EDGE_DEPTH_JUMP = 0.03
 # Sub-pixel offsets of the extra anti-aliasing rays, in pixels.
 AA_OFFSETS = ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25))
-RAY_THREADS = 1  # one scene per worker process: data generation parallelises over scenes
 
 
 @dataclass(frozen=True)
@@ -159,22 +158,11 @@ class Primary:
     trace: dict[str, np.ndarray]
 
 
-def _trace(scene: o3d.t.geometry.RaycastingScene, origins: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
+def _trace(scene: RayScene, origins: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
     """Cast (N,) rays; returns flat arrays: t (N,) (inf on miss), prim (N,) int64 (-1), uv (N, 2), ng (N, 3)."""
-    rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
-    out = scene.cast_rays(o3d.core.Tensor(rays), nthreads=RAY_THREADS)
-    t = out["t_hit"].numpy().astype(np.float64)
-    prim = out["primitive_ids"].numpy().astype(np.int64)
-    hit = np.isfinite(t)
-    prim[~hit] = MISS
-    return {
-        "origins": origins,
-        "dirs": dirs,
-        "t": t,
-        "prim": prim,
-        "uv": out["primitive_uvs"].numpy().astype(np.float64),
-        "ng": out["primitive_normals"].numpy().astype(np.float64),
-    }
+    out = scene.cast(np.concatenate([origins, dirs], axis=1).astype(np.float32))
+    out["prim"][~np.isfinite(out["t"])] = MISS
+    return {"origins": origins, "dirs": dirs, **out}
 
 
 class Renderer:
@@ -286,8 +274,7 @@ class Renderer:
             if cand.size:
                 rays = np.concatenate([lift[cand], delta[cand]], axis=1).astype(np.float32)
                 tfar = np.inf if lights.directional[li] else 0.999
-                blocked = self.scene.test_occlusions(o3d.core.Tensor(rays), tfar=tfar, nthreads=RAY_THREADS)
-                lit[cand[blocked.numpy().astype(bool)]] = False
+                lit[cand[self.scene.occluded(rays, tfar)]] = False
             gain = np.where(lit, ndl, 0.0)[:, None] * energy
             irradiance = irradiance + gain
             if np.any(spec_w > 0):

@@ -15,11 +15,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 
 from mvs.check import check_shape, require
 from mvs.errors import ConfigError
 from mvs.synth.noise import fbm
+from mvs.synth.raycast import RayScene, ray_scene
 
 
 @dataclass(frozen=True)
@@ -256,11 +256,9 @@ class Geometry:
     instance: np.ndarray
     closed: np.ndarray
 
-    def raycasting_scene(self) -> o3d.t.geometry.RaycastingScene:
-        """An open3d ray-casting scene holding every triangle as one geometry (primitive id = row)."""
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(self.vertices), o3d.core.Tensor(self.triangles))
-        return scene
+    def raycasting_scene(self, backend: str | None = None) -> RayScene:
+        """A ray-casting scene of every triangle (primitive id = row; :func:`mvs.synth.raycast.ray_scene`)."""
+        return ray_scene(self.vertices, self.triangles, backend)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(3,) minimum and (3,) maximum corner of all vertices."""
