@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import multiprocessing
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from mvs.check import require
+from mvs.errors import ConfigError
 from mvs.geometry import relative_projection
 from mvs.io.cams import Camera
 from mvs.synth import generate_sample
@@ -95,10 +99,51 @@ class SceneCache:
                 path.unlink(missing_ok=True)  # a torn file from an interrupted run: regenerate it
         scene = make_scene(self.cfg, seed, self.photos)
         if path is not None:
-            tmp = path.with_name(path.name + ".tmp.npz")
+            tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp.npz")  # per process: parallel fills never collide
             np.savez(tmp, **scene.__dict__)
             os.replace(tmp, path)
         return scene
+
+    def missing(self, seeds: Sequence[int]) -> list[int]:
+        """The seeds whose scene is not on disk yet."""
+        return [int(s) for s in seeds if (p := self._path(int(s))) is None or not p.is_file()]
+
+    def prefill(self, seeds: Sequence[int], workers: int) -> int:
+        """Generate the scenes of ``seeds`` not on disk yet with ``workers`` processes; returns how many.
+
+        For a fast accelerator, which would otherwise wait for the renderer (about half a CPU-second a scene
+        at 160x128): the training then reads every scene from disk. Needs a cache folder.
+        """
+        require(self.root is not None, ConfigError, "SceneCache.prefill needs a cache folder")
+        require(workers >= 1, ConfigError, f"prefill workers must be >= 1, got {workers}")
+        todo = self.missing(seeds)
+        if not todo:
+            return 0
+        if workers == 1:
+            for seed in todo:
+                self.get(seed)
+            return len(todo)
+        bank = None
+        if self.photos is not None:
+            bank = self.root / f".photo_bank.{os.getpid()}.npz"
+            self.photos.save(bank)
+        try:
+            ctx = multiprocessing.get_context("spawn")  # no forked CUDA or OpenMP state in the workers
+            with ctx.Pool(workers) as pool:
+                pool.starmap(_prefill, [(self.cfg.to_dict(), str(self.root), None if bank is None else str(bank),
+                                         todo[k::workers]) for k in range(workers)])
+        finally:
+            if bank is not None:
+                bank.unlink(missing_ok=True)
+        return len(todo)
+
+
+def _prefill(cfg: dict, root: str, bank: str | None, seeds: list[int]) -> None:
+    """One prefill worker: render ``seeds`` into the cache folder ``root``."""
+    torch.set_num_threads(1)
+    cache = SceneCache(TrainConfig.from_dict(cfg), root, None if bank is None else PhotoBank.load(bank))
+    for seed in seeds:
+        cache.get(seed)
 
 
 @dataclass

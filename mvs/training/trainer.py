@@ -61,7 +61,9 @@ class Trainer:
     """Owns the model, optimiser and RNG of one run folder."""
 
     def __init__(self, cfg: TrainConfig, run_dir: str | os.PathLike, cache_dir: str | os.PathLike | None = None,
-                 log: Callable[[str], None] | None = None) -> None:
+                 log: Callable[[str], None] | None = None, photos: PhotoBank | None = None) -> None:
+        """``photos``: the crops for photo textures (default: built from ``cfg.photo_dirs`` as
+        :meth:`photo_bank` builds them; a saved bank serves machines that cannot see the photographs)."""
         self.cfg = cfg
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -80,12 +82,27 @@ class Trainer:
         self.wall_seconds = 0.0
         self.recent: list[StepStats] = []  # the steps since the last log line
         self.stop_requested = False  # set (e.g. by a signal handler) to stop after the current step
-        photos = None
-        if cfg.photo_share > 0:
-            photos = PhotoBank.from_dirs(cfg.photo_dirs, exclude=cfg.photo_exclude, seed=cfg.seed)
+        if cfg.photo_share <= 0:
+            photos = None
+        elif photos is None:
+            photos = self.photo_bank(cfg)
             self.log(f"photo textures: {len(photos)} crops from {list(cfg.photo_dirs)}")
+        else:
+            self.log(f"photo textures: {len(photos)} crops from a saved bank")
         self.cache = SceneCache(cfg, cache_dir, photos)
         self.val_cache = SceneCache(cfg, cache_dir)  # validation: the plain generator, like the evaluation set
+
+    def prefill(self, workers: int) -> int:
+        """Render every training scene of the pool and every validation scene not cached yet, with ``workers``
+        processes (:meth:`SceneCache.prefill`); returns how many were rendered."""
+        cfg = self.cfg
+        made = self.cache.prefill(range(cfg.train_seed, cfg.train_seed + cfg.pool_size), workers)
+        return made + self.val_cache.prefill(range(cfg.val_seed, cfg.val_seed + cfg.val_scenes), workers)
+
+    @staticmethod
+    def photo_bank(cfg: TrainConfig) -> PhotoBank:
+        """The photo crops of a config: its photographs, exclusions and seed."""
+        return PhotoBank.from_dirs(cfg.photo_dirs, exclude=cfg.photo_exclude, seed=cfg.seed)
 
     # -- state -------------------------------------------------------------------------------------
     @property

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import signal
+import time
 from pathlib import Path
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+from mvs.synth.photo_textures import PhotoBank
 from mvs.training.config import TrainConfig
 from mvs.training.trainer import Trainer
 from nr2_cli.output import info, stderr
@@ -27,6 +29,14 @@ def train_cmd(
     photo_dir: list[Path] | None = typer.Option(None, "--photo-dir",
                                                 help="Directory of real photographs for photo textures "
                                                      "(replaces the config's photo_dirs; repeatable)."),
+    photo_bank: Path | None = typer.Option(None, "--photo-bank",
+                                           help="Photo crops saved by --save-photo-bank (for a machine that cannot "
+                                                "see the photographs), instead of reading photo_dirs."),
+    save_photo_bank: Path | None = typer.Option(None, "--save-photo-bank",
+                                                help="Write the config's photo crops to this .npz file and exit."),
+    prefill_workers: int = typer.Option(0, "--prefill-workers", min=0,
+                                        help="Before training, render every scene of the pool and the validation "
+                                             "set not cached yet with this many processes (0: render on demand)."),
 ) -> None:
     """Train (or resume training) NR2-Net with cross-entropy over inverse-depth bins."""
     cfg = TrainConfig.from_file(config) if config is not None else TrainConfig()
@@ -44,7 +54,17 @@ def train_cmd(
     if photo_dir:
         overrides["photo_dirs"] = tuple(str(p) for p in photo_dir)
     cfg = cfg.with_overrides(**overrides)
-    trainer = Trainer(cfg, run_dir, cache_dir if cache_dir is not None else run_dir / "cache", log=info)
+    if save_photo_bank is not None:
+        bank = Trainer.photo_bank(cfg)
+        bank.save(save_photo_bank)
+        info(f"{len(bank)} photo crops from {list(cfg.photo_dirs)} written to {save_photo_bank}")
+        return
+    photos = PhotoBank.load(photo_bank) if photo_bank is not None else None
+    trainer = Trainer(cfg, run_dir, cache_dir if cache_dir is not None else run_dir / "cache", log=info, photos=photos)
+    if prefill_workers:
+        start = time.perf_counter()
+        made = trainer.prefill(prefill_workers)
+        info(f"prefill: {made} scenes rendered with {prefill_workers} processes in {time.perf_counter() - start:.0f} s")
 
     def request_stop(signum: int, _frame: object) -> None:
         info(f"signal {signum}: saving the state after this step")
