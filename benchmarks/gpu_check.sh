@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU check of issue 10, one script for a fresh CUDA machine (H100/H200), about 10 minutes:
-# installs the CUDA build of the pinned torch as docker/worker-cuda.Dockerfile does (package registries
-# only), runs the CUDA-marked tests, then benchmarks 800x576, D = 256, 7 views per reference, fp32, bf16
+# uses the machine's own python3 with its CUDA build of PyTorch (the machine reaches no network), runs the
+# CUDA-marked tests, then benchmarks 800x576, D = 256, 7 views per reference, fp32, bf16
 # and fp16: seconds and peak GPU memory per view against the paper's 16.65 s / 3.4 GB.
 #
 #   bash benchmarks/gpu_check.sh [OUT_DIR]            # on the GPU machine (OUT_DIR default: $OUT or ./gpu_check)
@@ -18,13 +18,11 @@ if [ "$DRY" = 1 ]; then
     PY=${PYTHON:-.venv/bin/python}
     DEVICE=cpu SIZE=64x48 DEPTH=16 VIEWS=3 PRECISIONS=fp32,bf16
 else
-    VENV=${NR2_GPU_VENV:-/tmp/nr2_gpu_venv}
-    [ -x "$VENV/bin/python" ] || python3 -m venv "$VENV"
-    "$VENV/bin/pip" install -q --upgrade pip
-    "$VENV/bin/pip" install -q torch==2.13.0 --index-url https://download.pytorch.org/whl/cu126
-    "$VENV/bin/pip" install -q -e . 'pytest>=8'
-    PY="$VENV/bin/python"
-    "$PY" -c "import torch; assert torch.cuda.is_available(), 'no CUDA device'; print(torch.cuda.get_device_name())"
+    # The lent machines have no network: their own python3 holds PyTorch with CUDA (2.11 when last read, not
+    # the pinned CPU build) and pytest, but no open3d, so generated scenes take the PyTorch ray caster there.
+    PY=python3
+    export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
+    "$PY" -c "import torch; assert torch.cuda.is_available(), 'no CUDA device'; print(torch.__version__, torch.cuda.get_device_name())"
     DEVICE=cuda SIZE=800x576 DEPTH=256 VIEWS=7 PRECISIONS=fp32,bf16,fp16
 fi
 echo "== CUDA-marked tests" >&2

@@ -56,6 +56,16 @@ def open3d_available() -> bool:
     return True
 
 
+def chosen_backend(backend: str | None = None) -> str:
+    """The backend :func:`ray_scene` uses for ``backend`` (None: ``$NR2_RAYCAST``, else "auto"): "open3d" or
+    "torch"; "auto" is open3d where it imports."""
+    backend = backend or os.environ.get("NR2_RAYCAST", "auto")
+    require(backend in BACKENDS, ConfigError, f"ray casting backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "auto":
+        return "open3d" if open3d_available() else "torch"
+    return backend
+
+
 def ray_scene(vertices: np.ndarray, triangles: np.ndarray, backend: str | None = None) -> RayScene:
     """A ray-castable scene of (V, 3) vertices and (T, 3) triangles (rows = primitive ids).
 
@@ -66,10 +76,7 @@ def ray_scene(vertices: np.ndarray, triangles: np.ndarray, backend: str | None =
         ConfigError: an unknown backend, or "open3d" where it does not import.
     """
     check_shapes([(vertices, "V 3", "vertices"), (triangles, "T 3", "triangles")])
-    backend = backend or os.environ.get("NR2_RAYCAST", "auto")
-    require(backend in BACKENDS, ConfigError, f"ray casting backend must be one of {BACKENDS}, got {backend!r}")
-    if backend == "auto":
-        backend = "open3d" if open3d_available() else "torch"
+    backend = chosen_backend(backend)
     if backend == "open3d":
         require(open3d_available(), ConfigError, "ray casting backend 'open3d': open3d does not import here")
         return Open3dScene(vertices, triangles)
