@@ -11,10 +11,10 @@ from pathlib import Path
 
 import pytest
 import torch
+from test_photo_training import _photos
 
 from mvs.model.config import NR2Config
 from mvs.training.config import TrainConfig
-from test_photo_training import _photos
 
 ROOT = Path(__file__).resolve().parents[1]
 
