@@ -74,13 +74,14 @@ def test_training_from_a_saved_bank_and_a_prefilled_cache_takes_the_same_steps(t
     _photos(tmp_path / "p")
     config = tmp_path / "tiny.json"
     config.write_text(json.dumps(_cfg(tmp_path / "p").to_dict()))
-    saved = _train("-c", str(config), "--save-photo-bank", str(tmp_path / "bank.npz"))
+    bank = tmp_path / "new" / "bank.npz"  # its folder is made
+    saved = _train("-c", str(config), "--save-photo-bank", str(bank))
     assert saved.returncode == 0, saved.stderr
-    assert "photo crops" in saved.stderr + saved.stdout and (tmp_path / "bank.npz").is_file()
+    assert "photo crops" in saved.stderr + saved.stdout and bank.is_file()
     direct = _train("-c", str(config), "--run-dir", str(tmp_path / "direct"), "--cache-dir", str(tmp_path / "c1"))
     assert direct.returncode == 0, direct.stderr
     offline = _train("-c", str(config), "--run-dir", str(tmp_path / "offline"), "--cache-dir", str(tmp_path / "c2"),
-                     "--photo-bank", str(tmp_path / "bank.npz"), "--prefill-workers", "2",
+                     "--photo-bank", str(bank), "--prefill-workers", "2",
                      "--photo-dir", str(tmp_path / "nowhere"))  # the bank replaces the photographs
     assert offline.returncode == 0, offline.stderr
     assert "prefill: 4 scenes rendered with 2 processes" in offline.stderr + offline.stdout

@@ -173,6 +173,7 @@ class PhotoBank:
                 "PhotoBank.save: some textures were not built from sRGB crops")
         require(len({t.srgb.shape for t in self.textures}) == 1, ConfigError,
                 "PhotoBank.save: the crops differ in size")
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(path, crops=np.stack([t.srgb for t in self.textures]),
                             sources=np.array([t.source for t in self.textures]))
 
