@@ -74,15 +74,15 @@ class OnlineWTA:
             self.max = torch.where(better, logit, self.max)
             self.index = torch.where(better, torch.full_like(self.index, k), self.index)
             if r:
-                fresh = torch.full_like(self.window, -torch.inf)
-                fresh[:, r] = logit
-                for j in range(1, min(r, len(self.history)) + 1):
-                    fresh[:, r - j] = self.history[-j]
-                # Right neighbours of a winner that stays: plane k is neighbour j = k - index.
+                # Right neighbours of a winner that stays: plane k is neighbour k - index, in one scatter.
                 offset = k - self.index
-                for j in range(1, r + 1):
-                    hit = (offset == j) & ~better
-                    self.window[:, r + j] = torch.where(hit, logit, self.window[:, r + j])
+                right = ((offset >= 1) & (offset <= r) & ~better).unsqueeze(1)
+                slot = (r + offset).clamp(max=2 * r).unsqueeze(1)
+                self.window.scatter_(1, slot, torch.where(right, logit.unsqueeze(1), self.window.gather(1, slot)))
+                # A new winner: the last r planes on its left, itself, nothing yet on its right.
+                left = self.history[-r:]
+                none = torch.full_like(logit, -torch.inf)
+                fresh = torch.stack([none] * (r - len(left)) + left + [logit] + [none] * r, dim=1)
                 self.window = torch.where(better.unsqueeze(1), fresh, self.window)
         if r:
             self.history.append(logit)

@@ -119,8 +119,9 @@ PRECISION = Param(
     choices=PRECISIONS,
 )
 DEVICE = Param("auto", "Torch device: auto (CUDA when available, else the CPU), cpu, cuda, cuda:N.")
-REFINE_RADIUS = Param(1, "Neighbours on each side of the winning plane used by the sub-plane refinement "
+REFINE_RADIUS = Param(8, "Neighbours on each side of the winning plane used by the sub-plane refinement "
                       "(0 disables it).", ge=0)
+"""The default 8 was chosen from the measurements in docs/MODEL.md (wider windows refine better; 1 before)."""
 CONFIDENCE = Param(
     "mass",
     "Confidence rule: 'max' (the paper's max probability) or 'mass' (probability mass of the winner and its "

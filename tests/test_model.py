@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -94,10 +95,13 @@ def test_sweep_reversal_gives_reversed_hypotheses() -> None:
         sweep_hypotheses(torch.tensor([1.0]), torch.tensor([2.0]), 4, "sideways")
 
 
-def test_online_wta_equals_full_softmax_on_random_logits() -> None:
+@pytest.mark.parametrize("radius", [2, 8])
+def test_online_wta_equals_full_softmax_on_random_logits(radius: int) -> None:
     torch.manual_seed(0)
     logits = torch.randn(2, 37, 5, 7) * 4
-    wta = OnlineWTA(radius=2)
+    logits[0, 3] += 30  # a winner nearer the first plane than the radius: a window cut at the start
+    logits[1, 35] += 30  # and at the end
+    wta = OnlineWTA(radius=radius)
     for k in range(logits.shape[1]):
         wta.update(logits[:, k])
     index, conf, lse, refined = wta.result()
@@ -106,15 +110,15 @@ def test_online_wta_equals_full_softmax_on_random_logits() -> None:
     assert torch.allclose(conf, prob.max(1).values, atol=1e-5)
     assert torch.allclose(lse, logits.logsumexp(1), atol=1e-5)
     ks = torch.arange(37).view(1, -1, 1, 1).float()
-    near = ((ks - index.unsqueeze(1)).abs() <= 2).float()
+    near = ((ks - index.unsqueeze(1)).abs() <= radius).float()
     expected = (prob * near * ks).sum(1) / (prob * near).sum(1)
     assert torch.allclose(refined, expected, atol=1e-5)
     for r in (0, 1):  # smaller radii from the same kept window
         near = ((ks - index.unsqueeze(1)).abs() <= r).float()
         expected = (prob * near * ks).sum(1) / (prob * near).sum(1)
         assert torch.allclose(wta.refined_index(r), expected, atol=1e-5)
-    with pytest.raises(ConfigError, match="0..2"):
-        wta.refined_index(3)
+    with pytest.raises(ConfigError, match=f"0..{radius}"):
+        wta.refined_index(radius + 1)
 
 
 def test_online_wta_does_not_overflow() -> None:
@@ -267,8 +271,11 @@ def test_configs_with_removed_fields_load() -> None:
     with pytest.raises(ConfigError, match="attention_channels=5 .* lstm_hidden"):
         NR2Config.from_dict({**old, "attention_channels": 5})
     assert not {"num_depth", "attention_channels"} & set(NR2Config().to_dict())
-    shipped = read_checkpoint(SHIPPED_CHECKPOINT)["config"]  # written with both removed fields
-    assert {"num_depth", "attention_channels"} <= set(shipped) and NR2Config.from_dict(shipped) == NR2Config()
+    # The committed Baseline at step 1200 was written with both removed fields (the shipped weights no longer are).
+    written = read_checkpoint(Path(__file__).resolve().parents[1] / "training_runs" / "baseline" / "model.pt")["config"]
+    assert {"num_depth", "attention_channels"} <= set(written)
+    assert NR2Config.from_dict(written) == NR2Config(non_local=False)
+    assert NR2Config.from_dict(read_checkpoint(SHIPPED_CHECKPOINT)["config"]) == NR2Config()
 
 
 def test_the_network_is_composed_of_parts_built_from_the_config() -> None:
