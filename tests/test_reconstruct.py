@@ -133,3 +133,21 @@ def test_cli_refuses_a_checkpoint_of_another_network(scene, tmp_path) -> None:
                                       str(tmp_path / "other.pt")])
     assert res.exit_code != 0
     assert isinstance(res.exception, CheckpointError)
+
+
+def test_cli_refinement_radius_reaches_the_depth(scene, checkpoint, tmp_path) -> None:
+    runner = CliRunner()
+    depths = {}
+    for radius in ("0", "3"):
+        out = tmp_path / f"r{radius}"
+        res = runner.invoke(build_app(), ["reconstruct", str(scene), "--out", str(out), "--checkpoint",
+                                          str(checkpoint), "--num-depth", "8", "--max-dim", "48", "--precision",
+                                          "fp32", "--views", "0,1", "--refine-radius", radius])
+        assert res.exit_code == 0, res.output
+        depths[radius] = read_pfm(out / "depths" / "00000000.pfm")
+    planes = np.unique(depths["0"])
+    assert len(planes) <= 8  # radius 0: the argmax, one of the 8 plane depths
+    assert len(np.unique(depths["3"])) > 8 * len(planes)  # refined: between the planes
+    res = runner.invoke(build_app(), ["reconstruct", str(scene), "--out", str(tmp_path / "bad"), "--checkpoint",
+                                      str(checkpoint), "--refine-radius", "-1"])
+    assert res.exit_code != 0 and "refine_radius must be >= 0" in str(res.exception) + res.output

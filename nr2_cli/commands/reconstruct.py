@@ -22,6 +22,7 @@ from mvs.params import (
     NUM_DEPTH,
     NUM_SRC,
     PRECISION,
+    REFINE_RADIUS,
     Param,
     ReconstructParams,
 )
@@ -60,6 +61,7 @@ def reconstruct_cmd(
     device: str = _option(DEVICE),
     confidence: str = _option(CONFIDENCE),
     confidence_radius: int = _option(CONFIDENCE_RADIUS),
+    refine_radius: int = _option(REFINE_RADIUS),
     no_skip: bool = typer.Option(False, "--no-skip", help="Recompute views whose outputs already exist."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
@@ -81,6 +83,7 @@ def reconstruct_cmd(
         device=device,
         confidence=confidence,
         confidence_radius=confidence_radius,
+        refine_radius=refine_radius,
     )
     with Progress(
         TextColumn("[bold]{task.description}"),
