@@ -130,7 +130,8 @@ def main() -> None:
     for t in (0.002, 0.005, 0.01, 0.02):
         score(f"oracle: true error < {100 * t:g} %",
               lambda x, t=t: (x["err"] < t, np.zeros_like(x["psi"], dtype=bool)))
-    score("fixed 0.5 %, 2 px, >= 2 views, conf > 0.3 (docs/MODEL.md)", fixed(0.005, 2.0, 2, 0.3))
+    score("fixed 1 %, 1 px, >= 2 views, no confidence threshold (calibrated, docs/MODEL.md)", fixed(0.01, 1.0, 2, 0.0))
+    score("fixed 0.5 %, 2 px, >= 2 views, conf > 0.3 (the earlier calibration)", fixed(0.005, 2.0, 2, 0.3))
     score("fixed 0.5 %, 2 px, >= 1 view, conf > 0.3", fixed(0.005, 2.0, 1, 0.3))
     score("fixed 1 %, 2 px, >= 1 view, conf > 0.5", fixed(0.01, 2.0, 1, 0.5))
     X = np.concatenate([features(x) for x in views])
