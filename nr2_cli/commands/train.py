@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import signal
-import time
 from pathlib import Path
 
 import typer
@@ -11,7 +9,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from mvs.synth.photo_textures import PhotoBank
 from mvs.training.config import TrainConfig
-from mvs.training.trainer import Trainer
+from mvs.training.session import train_session
+from mvs.training.trainer import StepStats, Trainer
 from nr2_cli.output import info, stderr
 
 
@@ -60,39 +59,26 @@ def train_cmd(
         info(f"{len(bank)} photo crops from {list(cfg.photo_dirs)} written to {save_photo_bank}")
         return
     photos = PhotoBank.load(photo_bank) if photo_bank is not None else None
-    trainer = Trainer(cfg, run_dir, cache_dir if cache_dir is not None else run_dir / "cache", log=info, photos=photos)
-    if prefill_workers:
-        start = time.perf_counter()
-        made = trainer.prefill(prefill_workers)
-        info(f"prefill: {made} scenes rendered with {prefill_workers} processes in {time.perf_counter() - start:.0f} s")
-
-    def request_stop(signum: int, _frame: object) -> None:
-        info(f"signal {signum}: saving the state after this step")
-        trainer.stop_requested = True
-
-    signal.signal(signal.SIGTERM, request_stop)
-    signal.signal(signal.SIGINT, request_stop)
-    if not fresh and trainer.resume():
-        info(f"resumed {run_dir} at step {trainer.step}")
-    elif cfg.init_from:
-        parent = trainer.init_from(cfg.init_from)
-        info(f"started {run_dir} from {cfg.init_from} (its step {parent})")
-        trainer.log_validation()  # the parent's figures at this run's resolution: the mark to beat
     with Progress(
         TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[status]}"),
         TimeRemainingColumn(), console=stderr,
     ) as bar:
-        task = bar.add_task("train", total=cfg.steps, completed=trainer.step, status="")
+        task = bar.add_task("train", total=cfg.steps, completed=0, status="")
 
-        def log(line: str) -> None:
-            bar.console.print(line, highlight=False)
-            bar.update(task, completed=trainer.step, status=line[:60])
+        def start(trainer: Trainer) -> None:
+            bar.update(task, completed=trainer.step)
 
-        trainer.log = log
-        trainer.run(on_step=lambda s: bar.update(task, completed=s.step,
-                                                 status=f"loss {s.loss:.3f} acc {s.bin_accuracy:.2f}"))
-    state = "stopped" if trainer.stop_requested else "done"
-    info(f"{state}: {trainer.step} steps; checkpoint {run_dir / 'model.pt'}")
+            def log(line: str) -> None:
+                bar.console.print(line, highlight=False)
+                bar.update(task, completed=trainer.step, status=line[:60])
+
+            trainer.log = log
+
+        def step(s: StepStats) -> None:
+            bar.update(task, completed=s.step, status=f"loss {s.loss:.3f} acc {s.bin_accuracy:.2f}")
+
+        train_session(cfg, run_dir, cache_dir, photos=photos, prefill_workers=prefill_workers, fresh=fresh, log=info,
+                      on_start=start, on_step=step)
 
 
 def register(app: typer.Typer) -> None:
