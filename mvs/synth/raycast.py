@@ -115,22 +115,19 @@ class TorchScene:
         self.device = device
         v = torch.as_tensor(np.asarray(vertices, dtype=np.float32), device=device)
         tri = torch.as_tensor(np.asarray(triangles, dtype=np.int64), device=device)
-        T = tri.shape[0]
-        self.num_triangles = T
         v0, v1, v2 = v[tri[:, 0]], v[tri[:, 1]], v[tri[:, 2]]
-        centre = (v0 + v1 + v2) / 3
-        order = _morton_order(centre)
-        pad = (-T) % CLUSTER  # padding: degenerate triangles (zero edges never hit) with id -1
+        order = _morton_order((v0 + v1 + v2) / 3)
+        pad = (-len(tri)) % CLUSTER  # padding: degenerate triangles (zero edges never hit) with id -1
         ids = torch.cat([order, torch.full((pad,), -1, device=device, dtype=torch.long)])
-        safe = ids.clamp(min=0)
+        safe, real = ids.clamp(min=0), (ids >= 0)[:, None]
         self.ids = ids.view(-1, CLUSTER)  # (C, G) triangle rows
-        self.v0 = torch.where(ids[:, None] >= 0, v0[safe], 0.0).view(-1, CLUSTER, 3)
-        self.e1 = torch.where(ids[:, None] >= 0, (v1 - v0)[safe], 0.0).view(-1, CLUSTER, 3)
-        self.e2 = torch.where(ids[:, None] >= 0, (v2 - v0)[safe], 0.0).view(-1, CLUSTER, 3)
+        self.v0 = torch.where(real, v0[safe], 0.0).view(-1, CLUSTER, 3)
+        self.e1 = torch.where(real, (v1 - v0)[safe], 0.0).view(-1, CLUSTER, 3)
+        self.e2 = torch.where(real, (v2 - v0)[safe], 0.0).view(-1, CLUSTER, 3)
         corners = torch.stack([v0[safe], v1[safe], v2[safe]], 1)  # (C G, 3, 3)
         big = torch.finfo(torch.float32).max
-        lo = torch.where(ids[:, None] >= 0, corners.amin(1), big).view(-1, CLUSTER, 3).amin(1)
-        hi = torch.where(ids[:, None] >= 0, corners.amax(1), -big).view(-1, CLUSTER, 3).amax(1)
+        lo = torch.where(real, corners.amin(1), big).view(-1, CLUSTER, 3).amin(1)
+        hi = torch.where(real, corners.amax(1), -big).view(-1, CLUSTER, 3).amax(1)
         slack = 1e-5 * (1.0 + torch.maximum(lo.abs(), hi.abs()))  # boxes a hair wider than float rounding
         self.lo, self.hi = lo - slack, hi + slack  # (C, 3)
         n = torch.cross(v1 - v0, v2 - v0, dim=1)
