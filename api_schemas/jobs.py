@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 # The job parameters are declared once, torch-free, in mvs.params; FUSION_MODES and FusionMode are
 # re-exported as the API's names of the engine's one list (metrics.json, the client and the worker use them).
-from mvs.params import FUSION_MODES, JOB_PARAMS, ConfidenceRule, FusionMode, Precision, SfmMatcher  # noqa: F401
+from mvs.params import FUSION_MODES, JOB_PARAMS, ConfidenceRule, FusionMode, Precision, SfmMatcher, SmoothingRule  # noqa: F401
 
 
 class JobStatus(StrEnum):
@@ -102,6 +102,11 @@ class JobParams(BaseModel):
     sfm_refine_principal_point: bool = _field("sfm_refine_principal_point")
     confidence: ConfidenceRule = _field("confidence")
     confidence_radius: int = _field("confidence_radius")
+    smoothing: SmoothingRule = _field("smoothing")
+    smoothing_lambda: float = _field("smoothing_lambda")
+    smoothing_sigma: float = _field("smoothing_sigma")
+    smoothing_min_confidence: float = _field("smoothing_min_confidence")
+    smoothing_keep_confidence: float = _field("smoothing_keep_confidence")
 
     @field_validator("views")
     @classmethod

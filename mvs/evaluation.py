@@ -29,7 +29,7 @@ from mvs.io.images import image_size
 from mvs.io.pfm import read_pfm
 from mvs.metrics.scores import FIGURES, THRESHOLDS, DepthScores, depth_scores, resample_gt
 from mvs.model.checkpoint import load_model
-from mvs.params import DEVICE, MAX_DIM, NUM_DEPTH, NUM_SRC, PRECISION
+from mvs.params import DEVICE, MAX_DIM, NUM_DEPTH, NUM_SRC, PRECISION, SMOOTHING
 from mvs.scene import CAM_DIR, GT_DEPTH_DIR, IMAGE_DIR, PAIR_FILE, Scene, load_scene, prepare_view
 
 NCC_LABEL = "ncc"
@@ -100,11 +100,13 @@ class NetworkMethod:
         num_src: int = NUM_SRC.default,
         device: str = DEVICE.default,
         precision: str = PRECISION.default,
+        smoothing: str = SMOOTHING.default,
     ) -> None:
+        self.options = InferenceOptions(num_depth=num_depth, num_src=num_src, device=device, precision=precision,
+                                        smoothing=smoothing)
         self.checkpoint = None if checkpoint is None else Path(checkpoint)
         self.model, self.meta = load_model(self.checkpoint)
         self.max_dim = max_dim
-        self.options = InferenceOptions(num_depth=num_depth, num_src=num_src, device=device, precision=precision)
 
     def __call__(self, scene: Scene, view_ids: Sequence[int]) -> Iterator[DepthPrediction]:
         estimator = DepthEstimator(self.model, self.options)
@@ -273,7 +275,7 @@ def _views_with_gt(scene: Scene) -> list[int]:
     return views
 
 
-def _read_gt(scene: Scene, view_id: int) -> tuple[np.ndarray, Camera]:
+def read_gt_depth(scene: Scene, view_id: int) -> tuple[np.ndarray, Camera]:
     """The ground-truth depth of a view, and the scene camera scaled to its resolution."""
     path = scene.gt_depth_path(view_id)
     gt = read_pfm(path)
@@ -281,6 +283,45 @@ def _read_gt(scene: Scene, view_id: int) -> tuple[np.ndarray, Camera]:
     view = scene.view(view_id)
     width, height = view.image_size if view.image_size is not None else image_size(view.image_path)
     return gt, view.camera.scaled(gt.shape[1] / width, gt.shape[0] / height)
+
+
+@dataclass(frozen=True)
+class SweptReference:
+    """Reference view 0 of a scene after one sweep of the network (:func:`sweep_reference`).
+
+    Attributes:
+        name: the scene folder's name.
+        planes: (1, D) plane depths in sweep order.
+        image: (H, W, 3) uint8 reference image at the processed resolution.
+        gt: (H, W) ground-truth depth resampled to the processed pixels (<= 0 or NaN: none).
+    """
+
+    name: str
+    planes: Any
+    image: np.ndarray
+    gt: np.ndarray
+
+
+def sweep_reference(
+    model: Any, folder: Path, options: InferenceOptions, max_dim: int, consumers: Sequence[Any]
+) -> SweptReference:
+    """Sweep reference view 0 of a scene with its best sources from ``pair.txt`` once, as ``nr2 evaluate``
+    does, feeding every plane's (1, H, W) logits to each consumer's ``update`` (e.g.
+    :class:`mvs.inference.OnlineWTA`): the analyses of the decoding (scripts/refine_radius.py,
+    scripts/smoothing_grid.py, scripts/confidence_reliability.py) share this."""
+    scene = load_scene(folder)
+    ref = scene.view_ids[0]
+    est = DepthEstimator(model, options)
+    sources = select_sources(scene.view(ref).sources, scene.views, options.num_src)
+    for v in [ref, *sources]:
+        est.add_view(v, *prepare_view(scene, v, max_dim))
+    for _, logit in est.stream(ref, sources):
+        for consumer in consumers:
+            consumer.update(logit)
+    gt, gt_cam = read_gt_depth(scene, ref)
+    image = est.image(ref)
+    h, w = image.shape[:2]
+    return SweptReference(folder.name, est.hypotheses(ref), image, resample_gt(gt, gt_cam, est.camera(ref), (w, h)))
 
 
 def score_prediction(scene: Scene, prediction: DepthPrediction, method: str = "method") -> DepthScores:
@@ -299,7 +340,7 @@ def score_prediction(scene: Scene, prediction: DepthPrediction, method: str = "m
         f"{method}: view {view_id}: the prediction's camera pose differs from the scene's "
         f"({scene.root / CAM_DIR / f'{view_id:08d}_cam.txt'})",
     )
-    gt, gt_cam = _read_gt(scene, view_id)
+    gt, gt_cam = read_gt_depth(scene, view_id)
     height, width = prediction.depth.shape
     return depth_scores(prediction.depth, resample_gt(gt, gt_cam, prediction.camera, (width, height)))
 

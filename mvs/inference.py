@@ -26,6 +26,7 @@ from mvs.model.fast_sweep import FastSweep, Sections
 from mvs.model.features import standardize_images
 from mvs.model.nr2net import NR2Net
 from mvs.model.precision import autocast, resolve_precision
+from mvs.smoothing import SmoothingOptions, smooth_index
 
 ENGINES = ("fast", "reference")
 
@@ -186,6 +187,11 @@ class InferenceOptions:
     refine_radius: int = params.REFINE_RADIUS.field()
     confidence: str = params.CONFIDENCE.field(default="max")  # the paper's rule: see the docstring
     confidence_radius: int = params.CONFIDENCE_RADIUS.field()
+    smoothing: str = params.SMOOTHING.field()
+    smoothing_lambda: float = params.SMOOTHING_LAMBDA.field()
+    smoothing_sigma: float = params.SMOOTHING_SIGMA.field()
+    smoothing_min_confidence: float = params.SMOOTHING_MIN_CONFIDENCE.field()
+    smoothing_keep_confidence: float = params.SMOOTHING_KEEP_CONFIDENCE.field()
     engine: str = "fast"
     channels_last: bool = True
     compile: bool = False
@@ -196,6 +202,12 @@ class InferenceOptions:
             raise ConfigError(f"sweep must be one of {SWEEPS}, got {self.sweep!r}")
         if self.engine not in ENGINES:
             raise ConfigError(f"engine must be one of {ENGINES}, got {self.engine!r}")
+
+    def smoothing_options(self) -> SmoothingOptions:
+        """The settings of :func:`mvs.smoothing.smooth_index` of these options."""
+        return SmoothingOptions(lam=self.smoothing_lambda, sigma=self.smoothing_sigma,
+                                min_confidence=self.smoothing_min_confidence,
+                                keep_confidence=self.smoothing_keep_confidence)
 
     @classmethod
     def of(cls, reconstruct: params.ReconstructParams, **overrides: object) -> InferenceOptions:
@@ -243,6 +255,10 @@ class DepthEstimator:
         self._images[view_id] = image
         self._cameras[view_id] = camera
         self._features.pop(view_id, None)
+
+    def image(self, view_id: int) -> np.ndarray:
+        """(H, W, 3) uint8 image of a registered view (at the processed resolution)."""
+        return self._images[view_id]
 
     def camera(self, view_id: int) -> Camera:
         """The camera of a registered view (at the processed resolution)."""
@@ -328,12 +344,18 @@ class DepthEstimator:
         return self._estimate_fast(list(ref_ids), lists, sections)
 
     def _wta(self) -> OnlineWTA:
-        mass = self.options.confidence == "mass"
+        mass = self.options.confidence == "mass" or self.options.smoothing == "wls"
         return OnlineWTA(self.options.refine_radius, self.options.confidence_radius if mass else None)
 
-    def _finish(self, wta: OnlineWTA, depths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(depth (B, H, W), confidence (B, H, W)) from a fed winner-take-all and the (B, D) planes."""
+    def _finish(
+        self, wta: OnlineWTA, depths: torch.Tensor, ref_ids: Sequence[int]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(depth (B, H, W), confidence (B, H, W)) from a fed winner-take-all, the (B, D) planes and the B
+        reference views (whose images guide the smoothing)."""
         _, conf, _, refined = wta.result()
+        if self.options.smoothing == "wls":
+            images = torch.from_numpy(np.stack([self._images[r] for r in ref_ids])).to(self.device)
+            refined = smooth_index(refined, wta.mass(), images, self.options.smoothing_options())
         if self.options.confidence == "mass":
             conf = wta.mass()
         depth = index_to_depth(refined, depths)
@@ -346,7 +368,7 @@ class DepthEstimator:
         wta = self._wta()
         for _, logit in self.stream(ref_id, src_ids, engine="reference"):
             wta.update(logit)
-        depth, conf = self._finish(wta, self.hypotheses(ref_id))
+        depth, conf = self._finish(wta, self.hypotheses(ref_id), [ref_id])
         return DepthResult(
             depth=depth[0].cpu().numpy().astype(np.float32),
             confidence=conf[0].float().cpu().numpy().astype(np.float32),
@@ -361,7 +383,7 @@ class DepthEstimator:
         for _, logit in self._fast_logits(ref_ids, src_ids, sections):
             wta.update(logit)
         with torch.inference_mode():
-            depth, conf = self._finish(wta, torch.cat([self.hypotheses(r) for r in ref_ids]))
+            depth, conf = self._finish(wta, torch.cat([self.hypotheses(r) for r in ref_ids]), ref_ids)
         seconds = (time.perf_counter() - start) / len(ref_ids)
         depth = depth.cpu().numpy().astype(np.float32)
         conf = conf.float().cpu().numpy().astype(np.float32)

@@ -40,6 +40,11 @@ ConfidenceRule = Literal["max", "mass"]
 ``confidence_radius`` neighbours on each side (MVSNet)."""
 CONFIDENCES: tuple[str, ...] = get_args(ConfidenceRule)
 
+SmoothingRule = Literal["wls", "none"]
+"""``wls``: edge-aware confidence-weighted least squares over each depth map (:mod:`mvs.smoothing`); ``none``:
+the network's depth as it is (the paper's output)."""
+SMOOTHINGS: tuple[str, ...] = get_args(SmoothingRule)
+
 SfmMatcher = Literal["exhaustive", "sequential"]
 """Structure from motion: match every pair of photos, or each photo with its next ones in name order."""
 SFM_MATCHERS: tuple[str, ...] = get_args(SfmMatcher)
@@ -130,6 +135,23 @@ CONFIDENCE = Param(
 )
 """The default ``mass`` was chosen from the measurements in docs/MODEL.md."""
 CONFIDENCE_RADIUS = Param(2, "Neighbours on each side counted by 'mass'.", ge=0, service_le=8)
+SMOOTHING = Param(
+    "wls",
+    "Edge-aware smoothing of each depth map: 'wls' (confidence-weighted least squares guided by the reference "
+    "image's colour edges: pixels the network is unsure of are filled from confident neighbours) or 'none' "
+    "(the network's depth as it is, the paper's output).",
+    choices=SMOOTHINGS,
+)
+"""The default ``wls`` and the settings below were chosen on a tuning set apart from the yardstick
+(``scripts/smoothing_grid.py``, docs/MODEL.md)."""
+SMOOTHING_LAMBDA = Param(0.5, "Smoothing: weight of the smoothness against the network's depth.", ge=0.0,
+                         service_le=1000.0)
+SMOOTHING_SIGMA = Param(24.0, "Smoothing: colour difference (0-255 levels over RGB) at which a neighbour counts "
+                        "exp(-1/2).", ge=0.1, le=1000.0)
+SMOOTHING_MIN_CONFIDENCE = Param(0.35, "Smoothing: confidence (probability mass, 'mass' rule) below which a "
+                                 "pixel's own depth is ignored.", ge=0.0, le=1.0)
+SMOOTHING_KEEP_CONFIDENCE = Param(0.7, "Smoothing: confidence from which a pixel keeps the network's depth as "
+                                  "it is (above 1: every pixel is smoothed).", ge=0.0, le=2.0)
 SFM_MAX_DIM = Param(
     1600, "Photos without cameras: longest side for structure from motion (features, undistorted images).",
     ge=64, service_le=8192,
@@ -160,6 +182,11 @@ JOB_PARAMS: dict[str, Param] = {
     "sfm_refine_principal_point": SFM_REFINE_PRINCIPAL_POINT,
     "confidence": CONFIDENCE,
     "confidence_radius": CONFIDENCE_RADIUS,
+    "smoothing": SMOOTHING,
+    "smoothing_lambda": SMOOTHING_LAMBDA,
+    "smoothing_sigma": SMOOTHING_SIGMA,
+    "smoothing_min_confidence": SMOOTHING_MIN_CONFIDENCE,
+    "smoothing_keep_confidence": SMOOTHING_KEEP_CONFIDENCE,
 }
 """What a job may set, in the order of the API's schema. The device is the worker's (not a job's), and the
 refinement radius is not offered to jobs; the ``sfm_*`` parameters go to :class:`mvs.sfm.options.SfmOptions`."""
@@ -208,6 +235,11 @@ class ReconstructParams:
     refine_radius: int = REFINE_RADIUS.field()
     confidence: str = CONFIDENCE.field()
     confidence_radius: int = CONFIDENCE_RADIUS.field()
+    smoothing: str = SMOOTHING.field()
+    smoothing_lambda: float = SMOOTHING_LAMBDA.field()
+    smoothing_sigma: float = SMOOTHING_SIGMA.field()
+    smoothing_min_confidence: float = SMOOTHING_MIN_CONFIDENCE.field()
+    smoothing_keep_confidence: float = SMOOTHING_KEEP_CONFIDENCE.field()
 
     def __post_init__(self) -> None:
         check_params(self)

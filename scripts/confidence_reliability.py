@@ -17,11 +17,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mvs.evaluation import ReliabilityTable, _read_gt, find_scenes
-from mvs.inference import DepthEstimator, InferenceOptions, OnlineWTA, index_to_depth, select_sources
-from mvs.metrics.scores import THRESHOLDS, resample_gt
+from mvs.evaluation import ReliabilityTable, find_scenes, sweep_reference
+from mvs.inference import InferenceOptions, OnlineWTA, index_to_depth
+from mvs.metrics.scores import THRESHOLDS
 from mvs.model.checkpoint import load_model
-from mvs.scene import load_scene, prepare_view
 
 RULES = {"max": None, "mass r=1": 1, "mass r=2": 2, "mass r=3": 3}
 
@@ -47,23 +46,13 @@ def main() -> None:
             continue
         counts[kind] = counts.get(kind, 0) + 1
         used.append(folder.name)
-        scene = load_scene(folder)
-        ref = scene.view_ids[0]
-        est = DepthEstimator(model, options)
-        sources = select_sources(scene.view(ref).sources, scene.views, args.num_src)
-        for v in [ref, *sources]:
-            est.add_view(v, *prepare_view(scene, v, args.max_dim))
         wtas = {rule: OnlineWTA(options.refine_radius, r) for rule, r in RULES.items()}
-        for _, logit in est.stream(ref, sources):
-            for wta in wtas.values():
-                wta.update(logit)
-        gt, gt_cam = _read_gt(scene, ref)
+        swept = sweep_reference(model, folder, options, args.max_dim, list(wtas.values()))
         for rule, wta in wtas.items():
             _, conf, _, refined = wta.result()
             conf = wta.mass() if RULES[rule] is not None else conf
-            depth = index_to_depth(refined, est.hypotheses(ref))[0].cpu().numpy()
-            h, w = depth.shape
-            tables[rule].add(conf[0].float().cpu().numpy(), depth, resample_gt(gt, gt_cam, est.camera(ref), (w, h)))
+            depth = index_to_depth(refined, swept.planes)[0].cpu().numpy()
+            tables[rule].add(conf[0].float().cpu().numpy(), depth, swept.gt)
         print(f"{folder.name}: done", flush=True)
     edges = tables["max"].edges
     out = {"scenes": used, "num_depth": args.num_depth, "edges": list(edges), "rules": {}}

@@ -24,11 +24,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mvs.evaluation import _read_gt, find_scenes
-from mvs.inference import DepthEstimator, InferenceOptions, OnlineWTA, index_to_depth, select_sources
-from mvs.metrics.scores import depth_scores, resample_gt
+from mvs.evaluation import find_scenes, sweep_reference
+from mvs.inference import InferenceOptions, OnlineWTA, index_to_depth
+from mvs.metrics.scores import depth_scores
 from mvs.model.checkpoint import load_model
-from mvs.scene import load_scene, prepare_view
 
 COLUMNS = (("abs_rel_capped", "abs rel capped %"), ("within_1", "< 1 %"), ("within_2", "< 2 %"),
            ("within_5", "< 5 %"), ("within_10", "< 10 %"))
@@ -36,23 +35,10 @@ COLUMNS = (("abs_rel_capped", "abs rel capped %"), ("within_1", "< 1 %"), ("with
 
 def scene_figures(model, folder: Path, radii: list[int], options: InferenceOptions, max_dim: int) -> dict:
     """{radius: figures} of reference view 0 of one scene, from one sweep."""
-    scene = load_scene(folder)
-    ref = scene.view_ids[0]
-    est = DepthEstimator(model, options)
-    sources = select_sources(scene.view(ref).sources, scene.views, options.num_src)
-    for v in [ref, *sources]:
-        est.add_view(v, *prepare_view(scene, v, max_dim))
     wta = OnlineWTA(max(radii))
-    for _, logit in est.stream(ref, sources):
-        wta.update(logit)
-    gt, gt_cam = _read_gt(scene, ref)
-    planes = est.hypotheses(ref)
-    out = {}
-    for r in radii:
-        depth = index_to_depth(wta.refined_index(r), planes)[0].cpu().numpy()
-        h, w = depth.shape
-        out[str(r)] = depth_scores(depth, resample_gt(gt, gt_cam, est.camera(ref), (w, h))).figures()
-    return out
+    swept = sweep_reference(model, folder, options, max_dim, [wta])
+    return {str(r): depth_scores(index_to_depth(wta.refined_index(r), swept.planes)[0].cpu().numpy(),
+                                 swept.gt).figures() for r in radii}
 
 
 def table(results: dict[str, dict], radii: list[int]) -> list[str]:

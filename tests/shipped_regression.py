@@ -19,7 +19,8 @@ from mvs.synth import generate_sample
 
 EXPECTED = Path(__file__).resolve().parent / "data" / "shipped_model_regression.npz"
 SEED, KIND, VIEWS, SIZE = 3_100_000, "object", 3, (64, 48)  # seed outside training, validation and evaluation
-OPTIONS = dict(num_depth=32, num_src=2, precision="fp32", device="cpu", confidence="max")
+OPTIONS = dict(num_depth=32, num_src=2, precision="fp32", device="cpu", confidence="max", smoothing="none")
+"""The network alone (the paper's output): the edge-aware smoothing after it has tests of its own."""
 
 
 def checkpoint_sha256(path: Path = SHIPPED_CHECKPOINT) -> str:

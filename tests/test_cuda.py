@@ -59,3 +59,17 @@ def test_cuda_peak_memory_is_flat_in_depth() -> None:
         est.estimate(0, [1, 2, 3])
         peaks.append(torch.cuda.max_memory_allocated())
     assert peaks[1] < 1.1 * peaks[0]
+
+
+def test_cuda_smoothing_equals_the_cpu() -> None:
+    from mvs.smoothing import SmoothingOptions, smooth_index
+
+    gen = torch.Generator().manual_seed(4)
+    index = torch.rand((2, 48, 64), generator=gen, dtype=torch.float64) * 60
+    conf = torch.rand((2, 48, 64), generator=gen, dtype=torch.float64)
+    image = torch.rand((2, 48, 64, 3), generator=gen, dtype=torch.float64) * 255
+    opts = SmoothingOptions(max_iterations=5000, tolerance=1e-12)
+    cpu = smooth_index(index, conf, image, opts)
+    gpu = smooth_index(index.cuda(), conf.cuda(), image.cuda(), opts)
+    assert gpu.device.type == "cuda"
+    assert torch.allclose(gpu.cpu(), cpu, atol=1e-6)

@@ -191,6 +191,9 @@ def _camera(tx: float, ty: float = 0.0) -> Camera:
 
 
 def _estimators(model, **kw):
+    """The two engines on a random scene; the network's depth alone (smoothing "none": these tests compare
+    the engines, and the smoothing's conjugate gradients would turn float rounding into stopping points)."""
+    kw.setdefault("smoothing", "none")
     rng = np.random.default_rng(0)
     images = [rng.integers(0, 255, (16, 24, 3), dtype=np.uint8) for _ in range(5)]
     cams = [_camera(tx, ty) for tx, ty in ((0.0, 0.0), (-0.2, 0.1), (0.3, 0.0), (0.1, -0.2), (-0.3, -0.1))]

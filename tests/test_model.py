@@ -140,7 +140,8 @@ def test_streaming_estimator_equals_full_volume_softmax() -> None:
     torch.manual_seed(0)
     model = build_model(TINY).eval()
     rng = np.random.default_rng(0)
-    est = DepthEstimator(model, InferenceOptions(num_depth=11, precision="fp32", device="cpu", refine_radius=0))
+    est = DepthEstimator(model, InferenceOptions(num_depth=11, precision="fp32", device="cpu", refine_radius=0,
+                                                 smoothing="none"))  # the network's volume alone
     for v, tx in enumerate((0.0, -0.2, 0.3)):
         est.add_view(v, rng.integers(0, 255, (16, 24, 3), dtype=np.uint8), _camera(tx))
     streamed = torch.stack([logit for _, logit in est.stream(0, [1, 2], engine="reference")], dim=1)

@@ -142,7 +142,8 @@ def test_cli_refinement_radius_reaches_the_depth(scene, checkpoint, tmp_path) ->
         out = tmp_path / f"r{radius}"
         res = runner.invoke(build_app(), ["reconstruct", str(scene), "--out", str(out), "--checkpoint",
                                           str(checkpoint), "--num-depth", "8", "--max-dim", "48", "--precision",
-                                          "fp32", "--views", "0,1", "--refine-radius", radius])
+                                          "fp32", "--views", "0,1", "--refine-radius", radius,
+                                          "--smoothing", "none"])
         assert res.exit_code == 0, res.output
         depths[radius] = read_pfm(out / "depths" / "00000000.pfm")
     planes = np.unique(depths["0"])
@@ -151,3 +152,23 @@ def test_cli_refinement_radius_reaches_the_depth(scene, checkpoint, tmp_path) ->
     res = runner.invoke(build_app(), ["reconstruct", str(scene), "--out", str(tmp_path / "bad"), "--checkpoint",
                                       str(checkpoint), "--refine-radius", "-1"])
     assert res.exit_code != 0 and "refine_radius must be >= 0" in str(res.exception) + res.output
+
+
+def test_cli_smoothing_reaches_the_depth(scene, checkpoint, tmp_path) -> None:
+    runner = CliRunner()
+    depths = {}
+    for smoothing in ("none", "wls"):
+        out = tmp_path / smoothing
+        res = runner.invoke(build_app(), ["reconstruct", str(scene), "--out", str(out), "--checkpoint",
+                                          str(checkpoint), "--num-depth", "8", "--max-dim", "48", "--precision",
+                                          "fp32", "--views", "0,1", "--smoothing", smoothing,
+                                          "--smoothing-lambda", "50", "--smoothing-min-confidence", "0.9"])
+        assert res.exit_code == 0, res.output
+        depths[smoothing] = read_pfm(out / "depths" / "00000000.pfm")
+    # Smoothing moves the depth and makes it smoother (its neighbour differences shrink).
+    assert not np.allclose(depths["none"], depths["wls"])
+    roughness = {k: np.abs(np.diff(v, axis=1)).mean() + np.abs(np.diff(v, axis=0)).mean() for k, v in depths.items()}
+    assert roughness["wls"] < roughness["none"]
+    res = runner.invoke(build_app(), ["reconstruct", str(scene), "--out", str(tmp_path / "bad"), "--checkpoint",
+                                      str(checkpoint), "--smoothing", "median"])
+    assert res.exit_code != 0 and "smoothing must be one of" in str(res.exception) + res.output

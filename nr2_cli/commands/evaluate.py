@@ -11,7 +11,7 @@ from rich.table import Table
 from mvs.device import resolve_device
 from mvs.errors import ConfigError
 from mvs.evaluation import NCC_LABEL, EvaluationTable, Method, NCCMethod, NetworkMethod, evaluate, find_scenes
-from mvs.params import MAX_DIM, NUM_DEPTH, NUM_SRC
+from mvs.params import MAX_DIM, NUM_DEPTH, NUM_SRC, SMOOTHING
 from nr2_cli import output
 
 # Figure -> column header; every figure is shown in percent.
@@ -105,6 +105,8 @@ def evaluate_cmd(
     json_out: str | None = typer.Option(None, "--json", help="Write the figures as JSON to this file ('-': stdout)."),
     no_ncc: bool = typer.Option(False, "--no-ncc", help="Leave out the plane-sweep NCC baseline."),
     max_refs: int | None = typer.Option(None, "--max-refs", help="Reference views evaluated per scene (default: all)."),
+    smoothing: str = typer.Option(SMOOTHING.default, help=f"{SMOOTHING.doc} Every checkpoint. One of: "
+                                  f"{', '.join(SMOOTHING.choices or ())}."),
 ) -> None:
     """Relative depth error and shares within 1/2/5/10 % per scene and overall, for each method."""
     folders = find_scenes([*scenes, *(scene_dirs or [])]) if (scenes or scene_dirs) else []
@@ -119,7 +121,8 @@ def evaluate_cmd(
         )
     for name, path in zip(names, checkpoint, strict=True):
         methods[name] = NetworkMethod(
-            path, num_depth=num_depth, max_dim=max_dim, num_src=num_src, device=device, precision=precision
+            path, num_depth=num_depth, max_dim=max_dim, num_src=num_src, device=device, precision=precision,
+            smoothing=smoothing,
         )
     if not methods:
         raise ConfigError("nothing to evaluate: --no-ncc and no --checkpoint")
@@ -130,6 +133,7 @@ def evaluate_cmd(
         "ncc_window": ncc_window,
         "ncc_best_k": ncc_best_k,
         "max_refs": max_refs,
+        "smoothing": smoothing,
         "checkpoints": {name: str(path) for name, path in zip(names, checkpoint, strict=True)},
     }
     table = evaluate(folders, methods, progress=output.info, settings=settings, max_refs=max_refs)

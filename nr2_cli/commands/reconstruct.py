@@ -23,6 +23,11 @@ from mvs.params import (
     NUM_SRC,
     PRECISION,
     REFINE_RADIUS,
+    SMOOTHING,
+    SMOOTHING_KEEP_CONFIDENCE,
+    SMOOTHING_LAMBDA,
+    SMOOTHING_MIN_CONFIDENCE,
+    SMOOTHING_SIGMA,
     Param,
     ReconstructParams,
 )
@@ -62,6 +67,11 @@ def reconstruct_cmd(
     confidence: str = _option(CONFIDENCE),
     confidence_radius: int = _option(CONFIDENCE_RADIUS),
     refine_radius: int = _option(REFINE_RADIUS),
+    smoothing: str = _option(SMOOTHING),
+    smoothing_lambda: float = _option(SMOOTHING_LAMBDA),
+    smoothing_sigma: float = _option(SMOOTHING_SIGMA),
+    smoothing_min_confidence: float = _option(SMOOTHING_MIN_CONFIDENCE),
+    smoothing_keep_confidence: float = _option(SMOOTHING_KEEP_CONFIDENCE),
     no_skip: bool = typer.Option(False, "--no-skip", help="Recompute views whose outputs already exist."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
@@ -84,6 +94,11 @@ def reconstruct_cmd(
         confidence=confidence,
         confidence_radius=confidence_radius,
         refine_radius=refine_radius,
+        smoothing=smoothing,
+        smoothing_lambda=smoothing_lambda,
+        smoothing_sigma=smoothing_sigma,
+        smoothing_min_confidence=smoothing_min_confidence,
+        smoothing_keep_confidence=smoothing_keep_confidence,
     )
     with Progress(
         TextColumn("[bold]{task.description}"),
