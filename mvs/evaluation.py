@@ -324,6 +324,57 @@ def sweep_reference(
     return SweptReference(folder.name, est.hypotheses(ref), image, resample_gt(gt, gt_cam, est.camera(ref), (w, h)))
 
 
+DECODING_COLUMNS = (("abs_rel_capped", "abs rel capped %"), ("within_1", "< 1 %"), ("within_2", "< 2 %"),
+                    ("within_5", "< 5 %"), ("within_10", "< 10 %"))
+"""Figure -> column header of the decoding analyses' tables (:func:`kind_table`)."""
+
+
+def kind_table(results: Mapping[str, Mapping[str, Mapping[str, float]]], keys: Sequence[str], label: str) -> list[str]:
+    """Markdown rows of the decoding analyses: per kind and overall, one row per variant (means over scenes, %).
+
+    Args:
+        results: scene name -> variant key -> figures (:meth:`mvs.metrics.scores.DepthScores.figures`); a
+            scene's kind is its name up to the first ``_`` (``nr2 synth``'s ``KIND_SEED`` folders).
+        keys: the variants to show, in order. label: the variants' column header.
+    """
+    groups: dict[str, list[Mapping[str, Mapping[str, float]]]] = {}
+    for name, figures in results.items():
+        groups.setdefault(name.split("_")[0], []).append(figures)
+    groups["all"] = list(results.values())
+    lines = [f"| kind | {label} | scenes | " + " | ".join(h for _, h in DECODING_COLUMNS) + " |",
+             "|---|---|---|" + "---|" * len(DECODING_COLUMNS)]
+    for kind in sorted(groups, key=lambda k: (k == "all", k)):
+        for key in keys:
+            rows = [f[key] for f in groups[kind]]
+            cells = " | ".join(f"{100 * np.mean([row[c] for row in rows]):.2f}" for c, _ in DECODING_COLUMNS)
+            lines.append(f"| {kind} | {key} | {len(rows)} | {cells} |")
+    return lines
+
+
+def resumable_scenes(
+    paths: Sequence[str | os.PathLike], json_path: Path | None, header: Mapping[str, Any],
+    run: Callable[[Path], dict],
+) -> dict[str, dict]:
+    """``run(folder)`` for every scene under ``paths``, its result kept under the scene's name in
+    ``json_path`` (``header`` beside it, the file rewritten after every scene): a scene already in the file
+    with the same header is not run again, so a stopped analysis resumes. Returns name -> result."""
+    done: dict[str, dict] = {}
+    if json_path is not None and json_path.exists():
+        saved = json.loads(json_path.read_text())
+        if all(saved.get(k) == v for k, v in header.items()):
+            done = saved["scenes"]
+    for folder in find_scenes(paths):
+        if folder.name in done:
+            continue
+        start = time.perf_counter()
+        done[folder.name] = run(folder)
+        print(f"{folder.name}: {time.perf_counter() - start:.0f} s", flush=True)
+        if json_path is not None:
+            json_path.parent.mkdir(parents=True, exist_ok=True)
+            json_path.write_text(json.dumps({**header, "scenes": done}, indent=1) + "\n")
+    return done
+
+
 def score_prediction(scene: Scene, prediction: DepthPrediction, method: str = "method") -> DepthScores:
     """Score one predicted view against the scene's ground truth (resampled to the prediction's pixels).
 

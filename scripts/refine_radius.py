@@ -16,21 +16,14 @@ The JSON is rewritten after every scene and scenes already in it are skipped, so
 from __future__ import annotations
 
 import argparse
-import json
-import time
-from collections import defaultdict
 from pathlib import Path
 
-import numpy as np
 import torch
 
-from mvs.evaluation import find_scenes, sweep_reference
+from mvs.evaluation import kind_table, resumable_scenes, sweep_reference
 from mvs.inference import InferenceOptions, OnlineWTA, index_to_depth
 from mvs.metrics.scores import depth_scores
 from mvs.model.checkpoint import load_model
-
-COLUMNS = (("abs_rel_capped", "abs rel capped %"), ("within_1", "< 1 %"), ("within_2", "< 2 %"),
-           ("within_5", "< 5 %"), ("within_10", "< 10 %"))
 
 
 def scene_figures(model, folder: Path, radii: list[int], options: InferenceOptions, max_dim: int) -> dict:
@@ -39,22 +32,6 @@ def scene_figures(model, folder: Path, radii: list[int], options: InferenceOptio
     swept = sweep_reference(model, folder, options, max_dim, [wta])
     return {str(r): depth_scores(index_to_depth(wta.refined_index(r), swept.planes)[0].cpu().numpy(),
                                  swept.gt).figures() for r in radii}
-
-
-def table(results: dict[str, dict], radii: list[int]) -> list[str]:
-    """Markdown rows: per kind and overall, one row per radius (means over scenes, %)."""
-    groups: dict[str, list[dict]] = defaultdict(list)
-    for name, figures in results.items():
-        groups[name.split("_")[0]].append(figures)
-        groups["all"].append(figures)
-    lines = ["| kind | radius | scenes | " + " | ".join(h for _, h in COLUMNS) + " |",
-             "|---|---|---|" + "---|" * len(COLUMNS)]
-    for kind in sorted(groups, key=lambda k: (k == "all", k)):
-        for r in radii:
-            rows = [f[str(r)] for f in groups[kind]]
-            cells = " | ".join(f"{100 * np.mean([row[c] for row in rows]):.2f}" for c, _ in COLUMNS)
-            lines.append(f"| {kind} | {r} | {len(rows)} | {cells} |")
-    return lines
 
 
 def main() -> None:
@@ -73,24 +50,11 @@ def main() -> None:
         ap.error(f"--radii must be >= 0, got {radii[0]}")
     model, _ = load_model(args.checkpoint)
     options = InferenceOptions(num_depth=args.num_depth, num_src=args.num_src, precision=args.precision)
-    done: dict = {}
-    if args.json is not None and args.json.exists():
-        saved = json.loads(args.json.read_text())
-        if saved.get("radii") == radii and saved.get("num_depth") == args.num_depth:
-            done = saved["scenes"]
-    for folder in find_scenes(args.scenes):
-        if folder.name in done:
-            continue
-        start = time.perf_counter()
-        done[folder.name] = scene_figures(model, folder, radii, options, args.max_dim)
-        print(f"{folder.name}: {time.perf_counter() - start:.0f} s", flush=True)
-        if args.json is not None:
-            args.json.parent.mkdir(parents=True, exist_ok=True)
-            payload = {"checkpoint": str(args.checkpoint or "shipped"), "num_depth": args.num_depth,
-                       "num_src": args.num_src, "precision": args.precision, "radii": radii, "scenes": done}
-            args.json.write_text(json.dumps(payload, indent=1) + "\n")
-    print("\n".join(table(done, radii)))
-
+    header = {"checkpoint": str(args.checkpoint or "shipped"), "num_depth": args.num_depth,
+              "num_src": args.num_src, "precision": args.precision, "radii": radii}
+    done = resumable_scenes(args.scenes, args.json, header,
+                            lambda folder: scene_figures(model, folder, radii, options, args.max_dim))
+    print("\n".join(kind_table(done, [str(r) for r in radii], "radius")))
 
 if __name__ == "__main__":
     torch.set_num_threads(1)

@@ -25,22 +25,17 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
-import time
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from mvs.evaluation import find_scenes, sweep_reference
+from mvs.evaluation import DECODING_COLUMNS, kind_table, resumable_scenes, sweep_reference
 from mvs.inference import InferenceOptions, OnlineWTA, index_to_depth
 from mvs.metrics.scores import depth_scores
 from mvs.model.checkpoint import load_model
 from mvs.smoothing import SmoothingOptions, smooth_index
 
-COLUMNS = (("abs_rel_capped", "abs rel capped %"), ("within_1", "< 1 %"), ("within_2", "< 2 %"),
-           ("within_5", "< 5 %"), ("within_10", "< 10 %"))
 NONE = "none"
 
 
@@ -98,7 +93,7 @@ def scene_figures(swept: dict, grid: list[tuple[float, float, float, float]], op
 
 def means(results: dict[str, dict], setting: str, kind: str = "all") -> dict[str, float]:
     rows = [figs[setting] for name, figs in results.items() if kind == "all" or name.split("_")[0] == kind]
-    return {c: float(np.mean([row[c] for row in rows])) for c, _ in COLUMNS}
+    return {c: float(np.mean([row[c] for row in rows])) for c, _ in DECODING_COLUMNS}
 
 
 def choose(results: dict[str, dict]) -> str:
@@ -107,23 +102,6 @@ def choose(results: dict[str, dict]) -> str:
     floor = means(results, NONE)["within_1"]
     admissible = [s for s in settings if means(results, s)["within_1"] >= floor]
     return min(admissible, key=lambda s: means(results, s)["abs_rel_capped"])
-
-
-def table(results: dict[str, dict], settings: list[str]) -> list[str]:
-    """Markdown rows: per kind and overall, one row per setting (means over scenes, %)."""
-    kinds = sorted({name.split("_")[0] for name in results}) + ["all"]
-    counts = defaultdict(int)
-    for name in results:
-        counts[name.split("_")[0]] += 1
-    counts["all"] = len(results)
-    lines = ["| kind | smoothing | scenes | " + " | ".join(h for _, h in COLUMNS) + " |",
-             "|---|---|---|" + "---|" * len(COLUMNS)]
-    for kind in kinds:
-        for s in settings:
-            m = means(results, s, kind)
-            lines.append(f"| {kind} | {s} | {counts[kind]} | " + " | ".join(f"{100 * m[c]:.2f}" for c, _ in COLUMNS)
-                         + " |")
-    return lines
 
 
 def main() -> None:
@@ -151,27 +129,14 @@ def main() -> None:
     options = InferenceOptions(num_depth=args.num_depth, num_src=args.num_src, precision=args.precision,
                                smoothing="none")
     keys = [NONE] + [setting_key(*g) for g in grid]
-    done: dict = {}
-    if args.json is not None and args.json.exists():
-        saved = json.loads(args.json.read_text())
-        if saved.get("settings") == keys and saved.get("num_depth") == args.num_depth:
-            done = saved["scenes"]
-    for folder in find_scenes(args.scenes):
-        if folder.name in done:
-            continue
-        start = time.perf_counter()
-        swept = swept_scene(model, folder, options, args.max_dim, args.cache)
-        done[folder.name] = scene_figures(swept, grid, options)
-        print(f"{folder.name}: {time.perf_counter() - start:.0f} s", flush=True)
-        if args.json is not None:
-            args.json.parent.mkdir(parents=True, exist_ok=True)
-            payload = {"checkpoint": str(args.checkpoint or "shipped"), "num_depth": args.num_depth,
-                       "num_src": args.num_src, "precision": args.precision, "settings": keys, "scenes": done}
-            args.json.write_text(json.dumps(payload, indent=1) + "\n")
+    header = {"checkpoint": str(args.checkpoint or "shipped"), "num_depth": args.num_depth,
+              "num_src": args.num_src, "precision": args.precision, "settings": keys}
+    done = resumable_scenes(args.scenes, args.json, header, lambda folder: scene_figures(
+        swept_scene(model, folder, options, args.max_dim, args.cache), grid, options))
     chosen = choose(done)
     print(f"chosen: {chosen}")
     shown = keys if len(keys) <= 5 else [NONE, chosen]  # a short grid: every setting
-    print("\n".join(table(done, shown)))
+    print("\n".join(kind_table(done, shown, "smoothing")))
 
 
 if __name__ == "__main__":
