@@ -12,7 +12,9 @@ where y is the network's refined plane index, c_i = conf_i^2 where the confidenc
 and 0 below it (such a pixel only takes its neighbours' values), and w_ij = exp(-|I_i - I_j|^2 / (2 sigma^2))
 over the 4-neighbours of the reference image I (RGB, 0..255): the smoothness stops at colour edges. This is
 the weighted-least-squares filter (Farbman et al., SIGGRAPH 2008) with a confidence data term, the form of
-the fast bilateral solver's problem (Barron and Poole, ECCV 2016) on the pixel grid. The normal equations
+the fast bilateral solver's problem (Barron and Poole, ECCV 2016) on the pixel grid. Pixels whose confidence
+reaches ``keep_confidence`` keep the network's value exactly (what the fusion keeps is left as the network gave
+it); the others take the solution. The normal equations
 (C + lambda L_w) x = C y are solved by conjugate gradients with a Jacobi preconditioner, in float64, batched,
 on the device of the inputs.
 """
@@ -104,8 +106,8 @@ def smooth_index(
         options: the settings (default: the parameters' defaults).
 
     Returns:
-        (B, H, W) float64 smoothed index. With ``lam`` 0 it is ``index`` wherever the confidence reaches
-        ``min_confidence``.
+        (B, H, W) float64 smoothed index; ``index`` itself where the confidence reaches ``keep_confidence``,
+        and everywhere with ``lam`` 0.
     """
     options = options or SmoothingOptions()
     check_shapes([(index, "B H W", "index"), (confidence, "B H W", "confidence"), (image, "B H W 3", "image")])
