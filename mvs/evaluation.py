@@ -290,13 +290,11 @@ class SweptReference:
     """Reference view 0 of a scene after one sweep of the network (:func:`sweep_reference`).
 
     Attributes:
-        name: the scene folder's name.
         planes: (1, D) plane depths in sweep order.
         image: (H, W, 3) uint8 reference image at the processed resolution.
         gt: (H, W) ground-truth depth resampled to the processed pixels (<= 0 or NaN: none).
     """
 
-    name: str
     planes: Any
     image: np.ndarray
     gt: np.ndarray
@@ -321,7 +319,7 @@ def sweep_reference(
     gt, gt_cam = read_gt_depth(scene, ref)
     image = est.image(ref)
     h, w = image.shape[:2]
-    return SweptReference(folder.name, est.hypotheses(ref), image, resample_gt(gt, gt_cam, est.camera(ref), (w, h)))
+    return SweptReference(est.hypotheses(ref), image, resample_gt(gt, gt_cam, est.camera(ref), (w, h)))
 
 
 DECODING_COLUMNS = (("abs_rel_capped", "abs rel capped %"), ("within_1", "< 1 %"), ("within_2", "< 2 %"),

@@ -353,11 +353,12 @@ class DepthEstimator:
         """(depth (B, H, W), confidence (B, H, W)) from a fed winner-take-all, the (B, D) planes and the B
         reference views (whose images guide the smoothing)."""
         _, conf, _, refined = wta.result()
+        mass = wta.mass() if wta.mass_radius is not None else None
         if self.options.smoothing == "wls":
             images = torch.from_numpy(np.stack([self._images[r] for r in ref_ids])).to(self.device)
-            refined = smooth_index(refined, wta.mass(), images, self.options.smoothing_options())
+            refined = smooth_index(refined, mass, images, self.options.smoothing_options())
         if self.options.confidence == "mass":
-            conf = wta.mass()
+            conf = mass
         depth = index_to_depth(refined, depths)
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)

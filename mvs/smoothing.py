@@ -112,10 +112,9 @@ def smooth_index(
     options = options or SmoothingOptions()
     check_shapes([(index, "B H W", "index"), (confidence, "B H W", "confidence"), (image, "B H W 3", "image")])
     y = index.to(torch.float64)
-    c = data_weights(confidence, options.min_confidence)
     if options.lam == 0:
         return y
-    x = _solve(y, c, image.to(torch.float64), options)
+    x = _solve(y, data_weights(confidence, options.min_confidence), image.to(torch.float64), options)
     return torch.where(confidence.to(torch.float64) >= options.keep_confidence, y, x)
 
 
