@@ -23,7 +23,7 @@ from mvs.model.checkpoint import (
     save_checkpoint,
 )
 from mvs.model.features import standardize_images
-from mvs.model.loss import depth_cross_entropy, depth_to_bin
+from mvs.model.loss import depth_cross_entropy, depth_to_bin, depth_to_position
 
 TINY = NR2Config(block_size=4)
 
@@ -241,6 +241,47 @@ def test_depth_to_bin_and_loss() -> None:
     assert depth_cross_entropy(logits, gt, depths).item() == pytest.approx(np.log(4))
     index_b, _ = depth_to_bin(gt, depths.flip(1))
     assert index_b[0, 0, :3].tolist() == [3, 2, 1]
+
+
+def test_two_hot_target_splits_the_mass_between_the_bracketing_planes() -> None:
+    depths = sweep_hypotheses(torch.tensor([1.0]), torch.tensor([4.0]), 4, "forward")  # inv 1, .75, .5, .25
+    # Exactly on plane 1, a quarter of the way from plane 1 to plane 2, on the last plane, outside the range.
+    gt = torch.tensor([[[1 / 0.75, 1 / 0.6875, 4.0, 100.0]]])
+    position, valid = depth_to_position(gt, depths)
+    assert position[0, 0, :3].tolist() == pytest.approx([1.0, 1.25, 3.0])
+    assert valid[0, 0].tolist() == [True, True, True, False]
+    logits = torch.randn(1, 4, 1, 4, generator=torch.Generator().manual_seed(0))
+    log_prob = torch.log_softmax(logits, dim=1)[0, :, 0]
+    per_pixel = [-log_prob[1, 0], -(0.75 * log_prob[1, 1] + 0.25 * log_prob[2, 1]), -log_prob[3, 2]]
+    expected = float(torch.stack(per_pixel).mean())
+    assert depth_cross_entropy(logits, gt, depths, "two_hot").item() == pytest.approx(expected, rel=1e-6)
+    # On a plane the two-hot target is the paper's one-hot target.
+    on_plane = gt[..., [0, 2]]
+    assert depth_cross_entropy(logits[..., [0, 2]], on_plane, depths, "two_hot").item() == pytest.approx(
+        depth_cross_entropy(logits[..., [0, 2]], on_plane, depths, "nearest").item(), rel=1e-6
+    )
+    with pytest.raises(ConfigError, match="loss target"):
+        depth_cross_entropy(logits, gt, depths, "gaussian")
+
+
+def test_two_hot_optimum_recovers_the_sub_plane_position() -> None:
+    """Minimising the two-hot loss puts the distribution's mean on the ground truth's fractional index (the
+    nearest-plane loss puts it on the nearest plane): what the sub-plane refinement reads back."""
+    depths = sweep_hypotheses(torch.tensor([1.0]), torch.tensor([8.0]), 16, "forward")
+    inv = 1.0 / depths[0]
+    gt_position = torch.tensor([3.3, 7.5, 10.8])
+    gt_inv = inv[0] + (inv[-1] - inv[0]) * gt_position / 15
+    gt = (1.0 / gt_inv).view(1, 1, 3)
+    planes = torch.arange(16.0).view(1, 16, 1, 1)
+    for target, expected in (("two_hot", gt_position), ("nearest", gt_position.round())):
+        logits = torch.zeros(1, 16, 1, 3, requires_grad=True)
+        opt = torch.optim.Adam([logits], lr=0.1)
+        for _ in range(800):
+            opt.zero_grad()
+            depth_cross_entropy(logits, gt, depths, target).backward()
+            opt.step()
+        mean = (torch.softmax(logits.detach(), dim=1) * planes).sum(1)[0, 0]
+        assert mean.tolist() == pytest.approx(expected.tolist(), abs=0.05), target
 
 
 def test_config_validation_and_round_trip() -> None:

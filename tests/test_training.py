@@ -112,3 +112,21 @@ def test_a_plane_count_range_draws_d_per_step_reproducibly(tmp_path, monkeypatch
     assert set(seen) == {TINY.num_depth}
     with pytest.raises(ConfigError, match="num_depth_max"):
         TrainConfig(num_depth=48, num_depth_max=32)
+
+
+def test_the_loss_target_reaches_the_trainer_and_is_part_of_the_recipe(tmp_path, monkeypatch) -> None:
+    import mvs.training.trainer as trainer_module
+
+    targets: list[str] = []
+    real = trainer_module.depth_cross_entropy
+    monkeypatch.setattr(trainer_module, "depth_cross_entropy",
+                        lambda logits, gt, depths, target: targets.append(target) or real(logits, gt, depths, target))
+    cfg = TINY.with_overrides(loss_target="two_hot", val_every=100)
+    Trainer(cfg, tmp_path / "run", tmp_path / "cache").run(max_steps=1)
+    assert targets == ["two_hot"]
+    with pytest.raises(ConfigError, match="loss_target"):
+        Trainer(TINY, tmp_path / "run", tmp_path / "cache").resume()  # a run keeps its target
+    with pytest.raises(ConfigError, match="loss_target"):
+        TrainConfig(loss_target="soft")
+    older = {k: v for k, v in TINY.to_dict().items() if k != "loss_target"}  # a state saved before the option
+    assert TrainConfig.from_dict(older).loss_target == "nearest"

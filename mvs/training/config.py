@@ -10,6 +10,7 @@ from typing import Any
 
 from mvs.errors import ConfigError
 from mvs.model.config import NR2Config
+from mvs.model.loss import LOSS_TARGETS
 
 KINDS = ("object", "indoor", "outdoor")
 EVAL_SEED_OFFSET = 1_000_000
@@ -55,6 +56,9 @@ class TrainConfig:
             black (objects on a black background, as in Middlebury's temple).
         init_from: a ``state.pt`` of an earlier run whose weights and Adam moments start this run when
             its folder has no state yet (resolution, views and planes may differ; the layout may not).
+        loss_target: ``"nearest"`` (the paper: cross-entropy against the plane nearest the ground truth) or
+            ``"two_hot"`` (the mass split between the two bracketing planes, so the probabilities learn the
+            sub-plane position; :mod:`mvs.model.loss`).
     """
 
     model: NR2Config = field(default_factory=NR2Config)
@@ -88,6 +92,7 @@ class TrainConfig:
     photometric: float = 0.0
     dark_background: float = 0.0
     init_from: str = ""
+    loss_target: str = "nearest"
 
     def __post_init__(self) -> None:
         w, h = self.size
@@ -114,6 +119,8 @@ class TrainConfig:
             raise ConfigError("photo_share > 0 needs photo_dirs (directories of real photographs)")
         if not self.checkpoint_seconds >= 0:
             raise ConfigError(f"checkpoint_seconds must be >= 0, got {self.checkpoint_seconds}")
+        if self.loss_target not in LOSS_TARGETS:
+            raise ConfigError(f"loss_target must be one of {LOSS_TARGETS}, got {self.loss_target!r}")
         if not self.lr > 0:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
 

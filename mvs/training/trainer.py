@@ -23,13 +23,14 @@ import torch
 
 from mvs.device import resolve_device
 from mvs.errors import ConfigError
-from mvs.inference import index_to_depth, sweep_hypotheses
+from mvs.inference import OnlineWTA, index_to_depth, sweep_hypotheses
 from mvs.metrics.scores import DepthScores, depth_scores
 from mvs.model.checkpoint import migrate_optimizer_state, migrate_state_dict, save_checkpoint
 from mvs.model.features import standardize_images
 from mvs.model.loss import depth_cross_entropy, depth_to_bin
 from mvs.model.nr2net import NR2Net, build_model
 from mvs.model.precision import autocast, resolve_precision
+from mvs.params import REFINE_RADIUS
 from mvs.synth.photo_textures import PhotoBank
 from mvs.training.config import TrainConfig
 from mvs.training.data import Batch, SceneCache, make_batch
@@ -208,7 +209,7 @@ class Trainer:
         gt = batch.gt_depth.to(self.device)
         with autocast(self.device, self.precision):
             logits = self.model(images, batch.src_P_ref.to(self.device), depths)
-        loss = depth_cross_entropy(logits, gt, depths)
+        loss = depth_cross_entropy(logits, gt, depths, cfg.loss_target)
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
         self.scaler.unscale_(self.optimizer)
@@ -227,10 +228,14 @@ class Trainer:
 
     @torch.no_grad()
     def validate(self, figure: bool = True) -> dict[str, float]:
-        """Depth figures on the held-out validation scenes (seeds >= EVAL_SEED_OFFSET), forward sweep."""
+        """Depth figures on the held-out validation scenes (seeds >= EVAL_SEED_OFFSET), forward sweep.
+
+        The figures of the winning plane (``abs_rel``, ``within_1``, ...), and the same figures with the
+        sub-plane refinement that inference applies (suffix ``_refined``; :data:`mvs.params.REFINE_RADIUS`).
+        """
         cfg = self.cfg
         self.model.eval()
-        scores, rows = DepthScores(), []
+        scores, refined_scores, rows = DepthScores(), DepthScores(), []
         for i in range(cfg.val_scenes):
             seed = cfg.val_seed + i
             scene = self.val_cache.get(seed)
@@ -242,8 +247,14 @@ class Trainer:
                                     batch.src_P_ref.to(self.device), depths)
             pred = index_to_depth(logits.float().argmax(1).float(), depths)
             scores = scores + depth_scores(pred[0].cpu().numpy(), batch.gt_depth[0].numpy())
+            wta = OnlineWTA(REFINE_RADIUS.default)
+            for plane in logits.float().unbind(1):
+                wta.update(plane)
+            refined = index_to_depth(wta.refined_index(), depths)
+            refined_scores = refined_scores + depth_scores(refined[0].cpu().numpy(), batch.gt_depth[0].numpy())
             rows.append((batch.images[0, 0].permute(1, 2, 0).numpy(), batch.gt_depth[0].numpy(), pred[0].cpu().numpy()))
         figures = scores.figures()
+        figures.update({f"{name}_refined": value for name, value in refined_scores.figures().items()})
         if figure:
             from mvs.training.figures import validation_figure
 
