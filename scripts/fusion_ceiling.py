@@ -11,7 +11,12 @@ gt_points.ply at the default tau. Rules:
   could keep from these depth maps);
 - the calibrated fixed fusion of docs/MODEL.md and its one-view variants;
 - a logistic regression on the features above, fitted on this very scene (in-sample: an optimistic bound
-  for a per-pixel filter built from these features), at several score thresholds.
+  for a per-pixel filter built from these features), at several score thresholds;
+- two more signals on top of a one-view rule: *free-space violations* (a source whose depth map sees a surface
+  behind the pixel's point, with confidence > 0.5: the point floats in front of what that source sees, the
+  classic visibility test of Merrell et al.'s fusion) and open3d's statistical outlier removal of the cloud;
+  and the logistic regression again with the violation counts and 5x5 / 7x7 neighbourhood features
+  (mean and minimum confidence, mean consistency, texture, largest depth jump) added.
 
 Usage:
     python scripts/fusion_ceiling.py out/demo/scene out/demo_rec [--out docs/eval/demo_fusion_ceiling.txt]
@@ -57,6 +62,7 @@ def view_features(scene_dir: Path, depth_dir: Path) -> tuple[list[dict], list, t
         r_P_s = torch.from_numpy(np.stack([relative_projection(cams[r], cams[s]) for s in srcs])).float()
         d = depths[r].reshape(-1)
         psi, phi, d_re = reprojection_errors(uv, d, source_stack(depths[srcs]), s_P_r, r_P_s)
+        free_space = free_space_violations(uv, d, depths[srcs], torch.from_numpy(conf[srcs]), s_P_r)
         g = gt[r].reshape(-1)
         dn = d.numpy()
         log_d = np.log(np.maximum(depths[r].numpy(), 1e-9))
@@ -65,8 +71,58 @@ def view_features(scene_dir: Path, depth_dir: Path) -> tuple[list[dict], list, t
                        for dy in (-1, 0, 1) for dx in (-1, 0, 1)], axis=0).reshape(-1)
         views.append({"d": dn, "conf": conf[r].reshape(-1), "psi": psi.numpy(), "phi": phi.numpy(),
                       "d_re": d_re.numpy(), "jump": jump, "has_gt": g > 0,
+                      "free_space": free_space.numpy(), "texture": texture(scene.view(v).image_path, (H, W)),
                       "err": np.where(g > 0, np.abs(dn - g) / np.maximum(g, 1e-9), np.inf)})
     return views, cams, (H, W), read_ply(scene.gt_points_path).points
+
+
+def free_space_violations(uv: torch.Tensor, depth: torch.Tensor, src_depths: torch.Tensor, src_conf: torch.Tensor,
+                          s_P_r: torch.Tensor, margin: float = 0.01, min_conf: float = 0.5) -> torch.Tensor:
+    """(N,) sources whose depth map, at the nearest pixel the point projects to, lies more than ``margin``
+    (relative) behind the point with confidence > ``min_conf``: (N, 2) uv, (N,) depth, (S, H, W) source depths
+    and confidences, (S, 4, 4) reference -> source pixel-depth transforms."""
+    H, W = src_depths.shape[1:]
+    uvd = torch.cat([uv * depth[:, None], depth[:, None]], 1).t()  # (3, N)
+    xyz = s_P_r[:, :3, :3] @ uvd + s_P_r[:, :3, 3:4]  # (S, 3, N)
+    z = xyz[:, 2]
+    q = (xyz[:, :2] / torch.where(z > 0, z, torch.ones_like(z)).unsqueeze(1)).round()
+    inside = (z > 0) & (q[:, 0] >= 0) & (q[:, 0] <= W - 1) & (q[:, 1] >= 0) & (q[:, 1] <= H - 1)
+    qu, qv = q[:, 0].clamp(0, W - 1).long(), q[:, 1].clamp(0, H - 1).long()
+    s_idx = torch.arange(len(src_depths)).unsqueeze(1)
+    seen = src_depths[s_idx, qv, qu]
+    sure = src_conf[s_idx, qv, qu] > min_conf
+    return (inside & sure & (seen > z * (1 + margin))).sum(0)
+
+
+def texture(image_path: Path, size: tuple[int, int]) -> np.ndarray:
+    """(H * W,) mean absolute grey-level gradient of the image at the depth maps' size, 7x7 mean."""
+    from PIL import Image
+
+    grey = np.asarray(Image.open(image_path).convert("L").resize(size[::-1], Image.BILINEAR), np.float32) / 255
+    grad = np.abs(np.diff(grey, axis=1, append=grey[:, -1:])) + np.abs(np.diff(grey, axis=0, append=grey[-1:]))
+    return neighbourhood(grad.reshape(-1), size, 7, "mean")
+
+
+def neighbourhood(values: np.ndarray, size: tuple[int, int], window: int, how: str) -> np.ndarray:
+    """(H * W,) mean, min or max of (H * W,) values over a ``window`` square (edges replicated)."""
+    t = torch.from_numpy(np.ascontiguousarray(values, dtype=np.float32)).view(1, 1, *size)
+    t = torch.nn.functional.pad(t, (window // 2,) * 4, mode="replicate")
+    if how == "mean":
+        out = torch.nn.functional.avg_pool2d(t, window, 1)
+    else:
+        sign = 1 if how == "max" else -1
+        out = sign * torch.nn.functional.max_pool2d(sign * t, window, 1)
+    return out.reshape(-1).numpy()
+
+
+def context_features(x: dict, size: tuple[int, int]) -> np.ndarray:
+    """(N, F') the free-space violations and neighbourhood features, beside :func:`features`."""
+    consistent = ((x["psi"] < 2) & (x["phi"] < 0.01)).sum(1).astype(np.float32)
+    log_jump = np.log(x["jump"] + 1e-4)
+    cols = [x["free_space"], neighbourhood(x["free_space"], size, 5, "mean"), neighbourhood(x["conf"], size, 5, "mean"),
+            neighbourhood(x["conf"], size, 5, "min"), neighbourhood(consistent, size, 5, "mean"), x["texture"],
+            neighbourhood(log_jump, size, 7, "max")]
+    return np.c_[features(x), np.stack(cols, 1)]
 
 
 def features(x: dict) -> np.ndarray:
@@ -93,12 +149,23 @@ def fit_logistic(X: np.ndarray, y: np.ndarray, iters: int = 30) -> Callable[[np.
     return lambda F: 1 / (1 + np.exp(-np.c_[(F - mu) / sd, np.ones(len(F))] @ w))
 
 
-def fixed(rel: float, px: float, views: int, prob: float) -> Rule:
+def fixed(rel: float, px: float, views: int, prob: float, max_violations: int | None = None) -> Rule:
     def rule(x: dict) -> tuple[np.ndarray, np.ndarray]:
         used = (x["psi"] < px) & (x["phi"] < rel)
         keep = (used.sum(1) >= views) & (x["conf"] > prob)
+        if max_violations is not None:
+            keep &= x["free_space"] <= max_violations
         return keep, used & keep[:, None]
     return rule
+
+
+def remove_outliers(points: np.ndarray, neighbours: int = 16, std_ratio: float = 1.0) -> np.ndarray:
+    """open3d's statistical outlier removal of (N, 3) points."""
+    import open3d as o3d
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    _, kept = cloud.remove_statistical_outlier(nb_neighbors=neighbours, std_ratio=std_ratio)
+    return points[np.asarray(kept, dtype=np.int64)]
 
 
 def main() -> None:
@@ -111,7 +178,7 @@ def main() -> None:
     lines = [f"# {args.scene} with the depth maps of {args.depth_dir}: what a fusion filter can reach",
              "# rule | pixels kept | share of them within 1 % | precision % | recall % | F"]
 
-    def score(name: str, rule: Rule) -> None:
+    def score(name: str, rule: Rule, post: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         pts, kept, good = [], 0, 0
         for r, x in enumerate(views):
             keep, used = rule(x)
@@ -121,7 +188,10 @@ def main() -> None:
             good += int((x["err"][pix] < 0.01).sum())
             if len(pix):
                 pts.append(world_points(cams[r], torch.from_numpy(pix), torch.from_numpy(fused[pix]).float(), size))
-        e = point_errors(np.concatenate(pts) if pts else np.zeros((0, 3)), gt_points)
+        cloud = np.concatenate(pts) if pts else np.zeros((0, 3))
+        if post is not None and len(cloud):
+            cloud = post(cloud)
+        e = point_errors(cloud, gt_points)
         lines.append(f"{name} | {kept} | {100 * good / max(kept, 1):.1f} | {100 * e.precision:.1f} | "
                      f"{100 * e.recall:.1f} | {e.fscore:.3f}")
         print(lines[-1], flush=True)
@@ -144,6 +214,19 @@ def main() -> None:
             keep = x["score"] > t
             return keep, (x["psi"] < 2) & (x["phi"] < 0.01) & keep[:, None]
         score(f"logistic filter fitted on this scene (in-sample), score > {t}", learned)
+    score("fixed 1 %, 2 px, >= 1 view, conf > 0.5, no free-space violation", fixed(0.01, 2.0, 1, 0.5, 0))
+    for k, ratio in ((16, 1.0), (16, 0.5)):
+        score(f"fixed 1 %, 2 px, >= 1 view, conf > 0.5, then outlier removal ({k} neighbours, {ratio} std)",
+              fixed(0.01, 2.0, 1, 0.5), lambda pts, k=k, ratio=ratio: remove_outliers(pts, k, ratio))
+    X = np.concatenate([context_features(x, size) for x in views])
+    model = fit_logistic(X, y)
+    for x in views:
+        x["score"] = model(context_features(x, size))
+    for t in (0.5, 0.6, 0.7):
+        def learned_context(x: dict, t: float = t) -> tuple[np.ndarray, np.ndarray]:
+            keep = x["score"] > t
+            return keep, (x["psi"] < 2) & (x["phi"] < 0.01) & keep[:, None]
+        score(f"logistic filter with free-space and neighbourhood features (in-sample), score > {t}", learned_context)
     if args.out:
         args.out.write_text("\n".join(lines) + "\n")
 

@@ -8,7 +8,7 @@ choice), whose figures are the honest ones.
 
 Usage:
     python scripts/fusion_grid.py --calib out/fusion_calib --seeds 2100000 2100001 2100002 2100003 \
-        --target out/demo/scene --num-depth 64 [--json docs/eval/fusion_calibration.json]
+        --target out/demo/scene --num-depth 64 [--json docs/eval/fusion_calibration.json] [--checkpoint CK]
 """
 
 from __future__ import annotations
@@ -50,10 +50,11 @@ def label(p: FusionParams) -> dict:
     return {"mode": p.mode, **{k: round(d[k], 6) for k in keys}}
 
 
-def reconstruct(scene: Path, out: Path, num_depth: int) -> None:
+def reconstruct(scene: Path, out: Path, num_depth: int, checkpoint: Path | None = None) -> None:
     if (out / "depths").is_dir():
         return
-    subprocess.run([NR2, "reconstruct", str(scene), "--out", str(out), "--num-depth", str(num_depth)],
+    extra = ["--checkpoint", str(checkpoint)] if checkpoint else []
+    subprocess.run([NR2, "reconstruct", str(scene), "--out", str(out), "--num-depth", str(num_depth), *extra],
                    check=True, capture_output=True, text=True)
 
 
@@ -82,6 +83,8 @@ def main() -> None:
     ap.add_argument("--num-depth", type=int, default=64)
     ap.add_argument("--min-precision", type=float, default=0.90)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--checkpoint", type=Path, default=None,
+                    help="weights to reconstruct with (default: the shipped ones); one --calib folder per checkpoint")
     args = ap.parse_args()
     pairs = []
     for seed in args.seeds:
@@ -89,10 +92,10 @@ def main() -> None:
         if not scene.is_dir():
             subprocess.run([NR2, "synth", str(scene), "--seed", str(seed), "--kind", args.kind, "--views",
                             str(args.views), "--size", args.size], check=True, capture_output=True, text=True)
-        reconstruct(scene, args.calib / f"{args.kind}_{seed}_out", args.num_depth)
+        reconstruct(scene, args.calib / f"{args.kind}_{seed}_out", args.num_depth, args.checkpoint)
         pairs.append(_loaded(scene, args.calib / f"{args.kind}_{seed}_out"))
     target_out = args.calib / "target_out"
-    reconstruct(args.target, target_out, args.num_depth)
+    reconstruct(args.target, target_out, args.num_depth, args.checkpoint)
     target = _loaded(args.target, target_out)
     settings = grid()
     rows = []
@@ -106,7 +109,8 @@ def main() -> None:
             else max(range(len(rows)), key=lambda i: rows[i]["fscore"]))
     best, chosen = rows[pick], settings[pick]
     default = FusionParams(device="cpu")
-    result = {"calibration": {"seeds": args.seeds, "kind": args.kind, "size": args.size, "views": args.views,
+    result = {"calibration": {"checkpoint": str(args.checkpoint or "shipped"),
+                              "seeds": args.seeds, "kind": args.kind, "size": args.size, "views": args.views,
                               "num_depth": args.num_depth, "min_precision": args.min_precision},
               "grid": rows, "chosen": best,
               "target": {"scene": str(args.target), "chosen": score(*target, chosen),
