@@ -30,9 +30,7 @@ from mvs.smoothing import SmoothingOptions, smooth_index
 def maps(path: Path) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(1, H, W) refined index, (1, H, W) mass, (1, H, W, 3) image of one cached sweep."""
     with np.load(path) as z:
-        wta = OnlineWTA(8, 2)
-        for logit in z["logits"]:
-            wta.update(torch.from_numpy(logit.astype(np.float32))[None])
+        wta = OnlineWTA.over(torch.from_numpy(z["logits"])[None], 8, 2)
         return wta.refined_index(), wta.mass(), torch.from_numpy(z["image"])[None]
 
 

@@ -56,6 +56,19 @@ class OnlineWTA:
         self.window: torch.Tensor | None = None  # (B, 2R+1, H, W) logits around the winner
         self.history: list[torch.Tensor] = []  # the last R logits
 
+    @classmethod
+    def over(cls, logits: torch.Tensor, radius: int = 1, mass_radius: int | None = None) -> OnlineWTA:
+        """The winner-take-all fed with a whole volume of logits at once.
+
+        Args:
+            logits: (B, D, H, W) logits in sweep order (any float dtype; fed as float32).
+        """
+        check_shape(logits, "B D H W", "logits")
+        wta = cls(radius, mass_radius)
+        for logit in logits.float().unbind(1):
+            wta.update(logit)
+        return wta
+
     def update(self, logit: torch.Tensor) -> None:
         """Consume the next plane's logits, (B, H, W)."""
         check_shape(logit, "B H W", "logit")

@@ -159,6 +159,14 @@ def fixed(rel: float, px: float, views: int, prob: float, max_violations: int | 
     return rule
 
 
+def scored_above(threshold: float) -> Rule:
+    """Keep the pixels whose learned score (``x["score"]``) is above ``threshold``; average as the fusion does."""
+    def rule(x: dict) -> tuple[np.ndarray, np.ndarray]:
+        keep = x["score"] > threshold
+        return keep, (x["psi"] < 2) & (x["phi"] < 0.01) & keep[:, None]
+    return rule
+
+
 def remove_outliers(points: np.ndarray, neighbours: int = 16, std_ratio: float = 1.0) -> np.ndarray:
     """open3d's statistical outlier removal of (N, 3) points."""
     import open3d as o3d
@@ -210,10 +218,7 @@ def main() -> None:
     for x in views:
         x["score"] = model(features(x))
     for t in (0.5, 0.6, 0.7, 0.8):
-        def learned(x: dict, t: float = t) -> tuple[np.ndarray, np.ndarray]:
-            keep = x["score"] > t
-            return keep, (x["psi"] < 2) & (x["phi"] < 0.01) & keep[:, None]
-        score(f"logistic filter fitted on this scene (in-sample), score > {t}", learned)
+        score(f"logistic filter fitted on this scene (in-sample), score > {t}", scored_above(t))
     score("fixed 1 %, 2 px, >= 1 view, conf > 0.5, no free-space violation", fixed(0.01, 2.0, 1, 0.5, 0))
     for k, ratio in ((16, 1.0), (16, 0.5)):
         score(f"fixed 1 %, 2 px, >= 1 view, conf > 0.5, then outlier removal ({k} neighbours, {ratio} std)",
@@ -223,10 +228,7 @@ def main() -> None:
     for x in views:
         x["score"] = model(context_features(x, size))
     for t in (0.5, 0.6, 0.7):
-        def learned_context(x: dict, t: float = t) -> tuple[np.ndarray, np.ndarray]:
-            keep = x["score"] > t
-            return keep, (x["psi"] < 2) & (x["phi"] < 0.01) & keep[:, None]
-        score(f"logistic filter with free-space and neighbourhood features (in-sample), score > {t}", learned_context)
+        score(f"logistic filter with free-space and neighbourhood features (in-sample), score > {t}", scored_above(t))
     if args.out:
         args.out.write_text("\n".join(lines) + "\n")
 

@@ -74,9 +74,7 @@ def swept_scene(model, folder: Path, options: InferenceOptions, max_dim: int, ca
 
 def scene_figures(swept: dict, grid: list[tuple[float, float, float, float]], options: InferenceOptions) -> dict:
     """{setting: figures} of one swept reference view ("none": no smoothing)."""
-    wta = OnlineWTA(options.refine_radius, options.confidence_radius)
-    for logit in swept["logits"]:
-        wta.update(torch.from_numpy(logit.astype(np.float32))[None])
+    wta = OnlineWTA.over(torch.from_numpy(swept["logits"])[None], options.refine_radius, options.confidence_radius)
     planes = torch.from_numpy(swept["planes"])[None]
     index, mass = wta.refined_index(), wta.mass()
     image = torch.from_numpy(swept["image"])[None]

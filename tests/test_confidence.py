@@ -117,3 +117,14 @@ def test_estimator_mass_confidence_equals_the_full_volume() -> None:
     assert np.array_equal(results["mass"].depth, results["max"].depth)
     assert (results["mass"].confidence >= results["max"].confidence - 1e-6).all()
     assert not math.isclose(float(results["mass"].confidence.mean()), float(results["max"].confidence.mean()))
+
+
+def test_online_wta_over_a_volume_is_the_plane_by_plane_stream() -> None:
+    logits = torch.randn(2, 12, 3, 4, generator=torch.Generator().manual_seed(5)).half()
+    streamed = OnlineWTA(3, 2)
+    for k in range(12):
+        streamed.update(logits[:, k].float())
+    whole = OnlineWTA.over(logits, 3, 2)
+    for a, b in zip(whole.result(), streamed.result(), strict=True):
+        assert torch.equal(a, b)
+    assert torch.equal(whole.mass(), streamed.mass())

@@ -247,10 +247,7 @@ class Trainer:
                                     batch.src_P_ref.to(self.device), depths)
             pred = index_to_depth(logits.float().argmax(1).float(), depths)
             scores = scores + depth_scores(pred[0].cpu().numpy(), batch.gt_depth[0].numpy())
-            wta = OnlineWTA(REFINE_RADIUS.default)
-            for plane in logits.float().unbind(1):
-                wta.update(plane)
-            refined = index_to_depth(wta.refined_index(), depths)
+            refined = index_to_depth(OnlineWTA.over(logits, REFINE_RADIUS.default).refined_index(), depths)
             refined_scores = refined_scores + depth_scores(refined[0].cpu().numpy(), batch.gt_depth[0].numpy())
             rows.append((batch.images[0, 0].permute(1, 2, 0).numpy(), batch.gt_depth[0].numpy(), pred[0].cpu().numpy()))
         figures = scores.figures()
