@@ -7,7 +7,10 @@
 #      dashboard URL (with --keep the service keeps running for a person to open that URL)
 #
 # Usage: bash scripts/demo.sh [--keep] [FOLDER]  (default out/demo; run scripts/setup.sh first)
-# Knobs: DEMO_VIEWS (5), DEMO_SIZE (160x128), DEMO_NUM_DEPTH (64), DEMO_SEED (1), DEMO_KIND (object).
+# Knobs: DEMO_VIEWS (5), DEMO_SIZE (320x256), DEMO_NUM_DEPTH (128), DEMO_SEED (1), DEMO_KIND (object),
+#        DEMO_FUSION (for objects "calibrated": no smoothing and the fixed fusion, the setting calibrated on
+#        held-out object scenes at 320x256, docs/MODEL.md; otherwise "paper": the service's defaults, the
+#        edge-aware smoothing and NR2-Net's dynamic fusion).
 # FOLDER keeps scene/, service/ (database, objects, serve.log) and results/; a rerun replaces them.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -30,10 +33,20 @@ for arg in "$@"; do
 done
 OUT=${FOLDER:-out/demo}
 VIEWS=${DEMO_VIEWS:-5}
-SIZE=${DEMO_SIZE:-160x128}
-NUM_DEPTH=${DEMO_NUM_DEPTH:-64}
+SIZE=${DEMO_SIZE:-320x256}
+NUM_DEPTH=${DEMO_NUM_DEPTH:-128}
 SEED=${DEMO_SEED:-1}
 KIND=${DEMO_KIND:-object}
+FUSION=${DEMO_FUSION:-$([ "$KIND" = object ] && echo calibrated || echo paper)}
+case "$FUSION" in
+    # The setting chosen by scripts/fusion_grid.py on four held-out object scenes of 5 views at 320x256, D = 128,
+    # among the smoothing none/wls and 203 fusion settings (docs/eval/fusion_calibration_object_320_raw_fine.json,
+    # docs/MODEL.md): it is calibrated for objects at that size, not for indoor or outdoor scenes.
+    calibrated) FUSION_PARAMS=(--param smoothing=none --param fusion=fixed --param fixed_rel_depth=0.004
+                               --param fixed_reproj_px=2 --param fixed_min_views=1 --param fixed_prob=0.4) ;;
+    paper) FUSION_PARAMS=() ;;
+    *) echo "demo: DEMO_FUSION must be 'calibrated' or 'paper', got '$FUSION'" >&2; exit 2 ;;
+esac
 
 mkdir -p "$OUT"
 OUT=$(cd "$OUT" && pwd)
@@ -85,7 +98,7 @@ fi
 # Data lines (job, metrics summary, point cloud) go to summary.txt and are shown once the service has
 # stopped; progress and the job's log go to the terminal as they happen.
 env -u NR2_API_KEY "$NR2" submit "$OUT/scene" --server "$SERVER" --param num_depth="$NUM_DEPTH" \
-    --wait --out "$OUT/results" --what pointcloud,metrics,previews,depth >"$OUT/summary.txt"
+    ${FUSION_PARAMS[@]+"${FUSION_PARAMS[@]}"} --wait --out "$OUT/results" --what pointcloud,metrics,previews,depth >"$OUT/summary.txt"
 
 JOB=$(sed -n 's/^job \([0-9a-f]\{8,\}\) .*/\1/p' "$OUT/summary.txt" | head -n 1)
 DASHBOARD="$SERVER/#/jobs/$JOB"
@@ -97,7 +110,7 @@ echo
 grep -v '^point cloud: ' "$OUT/summary.txt"
 echo "scene (with ground truth): $OUT/scene"
 echo "depth maps and their previews: $OUT/results/depths, $OUT/results/previews"
-echo "demo finished in $(( $(date +%s) - start )) s: $VIEWS views of $SIZE, $NUM_DEPTH depth planes"
+echo "demo finished in $(( $(date +%s) - start )) s: $VIEWS views of $SIZE, $NUM_DEPTH depth planes, $FUSION fusion"
 grep '^point cloud: ' "$OUT/summary.txt"
 if [ "$KEEP" = 1 ]; then
     echo "dashboard: $DASHBOARD"

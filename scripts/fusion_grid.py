@@ -8,7 +8,7 @@ choice), whose figures are the honest ones.
 
 Usage:
     python scripts/fusion_grid.py --calib out/fusion_calib --seeds 2100000 2100001 2100002 2100003 \
-        --target out/demo/scene --num-depth 64 [--json docs/eval/fusion_calibration.json] [--checkpoint CK]
+        --target out/demo/scene --num-depth 64 [--json docs/eval/fusion_calibration.json] [--checkpoint CK] [--fine]
 """
 
 from __future__ import annotations
@@ -33,13 +33,22 @@ from mvs.scene import load_scene
 NR2 = str(Path(sys.executable).with_name("nr2"))
 
 
-def grid() -> list[FusionParams]:
+def grid(fine: bool = False) -> list[FusionParams]:
+    """The settings tried: the paper's dynamic fusion around its thresholds, D2HC's, MVSNet's fixed one; with
+    ``fine``, also a finer one-view ``fixed`` grid (depth, reprojection and confidence thresholds)."""
     base = FusionParams(device="cpu")
     out = [replace(base, mode="nr2", tau0=t, eps_per_mu=e, eta_per_mu=h)
            for t, e, h in itertools.product((0.6, 0.3, 0.15, 0.05), (0.25, 0.5), (1 / 1300, 2 / 1300, 4 / 1300))]
     out += [replace(base, mode="d2hc", d2hc_prob=p) for p in (0.35, 0.2, 0.1, 0.05)]
     out += [replace(base, mode="fixed", fixed_rel_depth=r, fixed_reproj_px=px, fixed_min_views=v, fixed_prob=p)
             for r, px, v, p in itertools.product((0.003, 0.005, 0.01), (0.5, 1.0, 2.0), (1, 2, 3), (0.0, 0.1, 0.3))]
+    if fine:
+        seen = {label(p)["mode"] + str(sorted(label(p).items())) for p in out}
+        for r, px, p in itertools.product((0.003, 0.004, 0.005, 0.007, 0.01), (0.75, 1.0, 1.5, 2.0),
+                                          (0.2, 0.3, 0.4, 0.5, 0.6)):
+            q = replace(base, mode="fixed", fixed_rel_depth=r, fixed_reproj_px=px, fixed_min_views=1, fixed_prob=p)
+            if q.mode + str(sorted(label(q).items())) not in seen:
+                out.append(q)
     return out
 
 
@@ -50,10 +59,21 @@ def label(p: FusionParams) -> dict:
     return {"mode": p.mode, **{k: round(d[k], 6) for k in keys}}
 
 
-def reconstruct(scene: Path, out: Path, num_depth: int, checkpoint: Path | None = None) -> None:
+def choose(rows: list[dict], min_precision: float) -> int:
+    """Index of the row with the highest mean recall among those with mean precision >= ``min_precision``
+    (the first such row on a tie); the highest F-score when none reaches it."""
+    ok = [i for i, r in enumerate(rows) if r["precision"] >= min_precision]
+    if ok:
+        return max(ok, key=lambda i: rows[i]["recall"])
+    return max(range(len(rows)), key=lambda i: rows[i]["fscore"])
+
+
+def reconstruct(scene: Path, out: Path, num_depth: int, checkpoint: Path | None = None,
+                smoothing: str | None = None) -> None:
     if (out / "depths").is_dir():
         return
     extra = ["--checkpoint", str(checkpoint)] if checkpoint else []
+    extra += ["--smoothing", smoothing] if smoothing else []
     subprocess.run([NR2, "reconstruct", str(scene), "--out", str(out), "--num-depth", str(num_depth), *extra],
                    check=True, capture_output=True, text=True)
 
@@ -83,6 +103,9 @@ def main() -> None:
     ap.add_argument("--num-depth", type=int, default=64)
     ap.add_argument("--min-precision", type=float, default=0.90)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--smoothing", default=None,
+                    help="smoothing of the depth maps (default: the service's); one --calib folder per value")
+    ap.add_argument("--fine", action="store_true", help="add the finer one-view fixed grid (see grid())")
     ap.add_argument("--checkpoint", type=Path, default=None,
                     help="weights to reconstruct with (default: the shipped ones); one --calib folder per checkpoint")
     args = ap.parse_args()
@@ -92,26 +115,25 @@ def main() -> None:
         if not scene.is_dir():
             subprocess.run([NR2, "synth", str(scene), "--seed", str(seed), "--kind", args.kind, "--views",
                             str(args.views), "--size", args.size], check=True, capture_output=True, text=True)
-        reconstruct(scene, args.calib / f"{args.kind}_{seed}_out", args.num_depth, args.checkpoint)
+        reconstruct(scene, args.calib / f"{args.kind}_{seed}_out", args.num_depth, args.checkpoint, args.smoothing)
         pairs.append(_loaded(scene, args.calib / f"{args.kind}_{seed}_out"))
     target_out = args.calib / "target_out"
-    reconstruct(args.target, target_out, args.num_depth, args.checkpoint)
+    reconstruct(args.target, target_out, args.num_depth, args.checkpoint, args.smoothing)
     target = _loaded(args.target, target_out)
-    settings = grid()
+    settings = grid(args.fine)
     rows = []
     for p in settings:
         per = [score(*pair, p) for pair in pairs]
         rows.append({"setting": label(p), "precision": float(np.mean([r["precision"] for r in per])),
                      "recall": float(np.mean([r["recall"] for r in per])),
                      "fscore": float(np.mean([r["fscore"] for r in per]))})
-    ok = [i for i, r in enumerate(rows) if r["precision"] >= args.min_precision]
-    pick = (max(ok, key=lambda i: rows[i]["recall"]) if ok
-            else max(range(len(rows)), key=lambda i: rows[i]["fscore"]))
+    pick = choose(rows, args.min_precision)
     best, chosen = rows[pick], settings[pick]
     default = FusionParams(device="cpu")
     result = {"calibration": {"checkpoint": str(args.checkpoint or "shipped"),
                               "seeds": args.seeds, "kind": args.kind, "size": args.size, "views": args.views,
-                              "num_depth": args.num_depth, "min_precision": args.min_precision},
+                              "num_depth": args.num_depth, "min_precision": args.min_precision,
+                              "smoothing": args.smoothing or "default", "fine": args.fine},
               "grid": rows, "chosen": best,
               "target": {"scene": str(args.target), "chosen": score(*target, chosen),
                          "default": score(*target, default)}}

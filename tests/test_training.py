@@ -130,3 +130,17 @@ def test_the_loss_target_reaches_the_trainer_and_is_part_of_the_recipe(tmp_path,
         TrainConfig(loss_target="soft")
     older = {k: v for k, v in TINY.to_dict().items() if k != "loss_target"}  # a state saved before the option
     assert TrainConfig.from_dict(older).loss_target == "nearest"
+
+
+def test_a_repeated_kind_weights_the_training_pool_but_not_the_validation_scenes(tmp_path) -> None:
+    from mvs.training.data import kind_of
+
+    weighted = TINY.with_overrides(kinds=("object", "indoor", "outdoor", "outdoor"), val_scenes=4)
+    plain = TINY.with_overrides(val_scenes=4)
+    pool = [kind_of(weighted, weighted.train_seed + k) for k in range(8)]
+    assert pool.count("outdoor") == 4 and pool.count("object") == 2
+    trainers = [Trainer(cfg, tmp_path / name, tmp_path / "cache") for cfg, name in ((weighted, "w"), (plain, "p"))]
+    seeds = range(weighted.val_seed, weighted.val_seed + 4)
+    kinds = [[kind_of(t.val_cache.cfg, s) for s in seeds] for t in trainers]
+    assert kinds[0] == kinds[1] == [kind_of(plain, s) for s in seeds]
+    assert set(kinds[0]) == {"object", "indoor", "outdoor"}

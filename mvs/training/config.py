@@ -34,7 +34,8 @@ class TrainConfig:
             ``num_depth .. num_depth_max`` (a curriculum over the planes per disparity: the network is tuned
             to the spacing it was trained at, docs/MODEL.md; validation keeps ``num_depth``).
         scene_views: views rendered per generated scene (samples pick a reference and sources among them).
-        kinds: scene kinds, cycled by seed.
+        kinds: scene kinds of the training pool, cycled by seed; repeat a kind to weight it (validation cycles
+            through the distinct kinds, in order).
         train_seed: first training seed; scene seeds are train_seed + k, k < pool_size.
         pool_size: distinct training scenes (cached on disk after first use).
         val_seed: first validation seed (>= EVAL_SEED_OFFSET). val_scenes: held-out scenes per validation.

@@ -91,7 +91,9 @@ class Trainer:
         else:
             self.log(f"photo textures: {len(photos)} crops from a saved bank")
         self.cache = SceneCache(cfg, cache_dir, photos)
-        self.val_cache = SceneCache(cfg, cache_dir)  # validation: the plain generator, like the evaluation set
+        # Validation: the plain generator, like the evaluation set, cycling through the distinct kinds in order,
+        # so that a config weighting a kind by repeating it validates on the same scenes as its parent.
+        self.val_cache = SceneCache(cfg.with_overrides(kinds=tuple(dict.fromkeys(cfg.kinds))), cache_dir)
 
     def prefill(self, workers: int) -> int:
         """Render every training scene of the pool and every validation scene not cached yet, with ``workers``
