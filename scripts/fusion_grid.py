@@ -43,11 +43,11 @@ def grid(fine: bool = False) -> list[FusionParams]:
     out += [replace(base, mode="fixed", fixed_rel_depth=r, fixed_reproj_px=px, fixed_min_views=v, fixed_prob=p)
             for r, px, v, p in itertools.product((0.003, 0.005, 0.01), (0.5, 1.0, 2.0), (1, 2, 3), (0.0, 0.1, 0.3))]
     if fine:
-        seen = {label(p)["mode"] + str(sorted(label(p).items())) for p in out}
+        seen = {tuple(label(p).items()) for p in out}
         for r, px, p in itertools.product((0.003, 0.004, 0.005, 0.007, 0.01), (0.75, 1.0, 1.5, 2.0),
                                           (0.2, 0.3, 0.4, 0.5, 0.6)):
             q = replace(base, mode="fixed", fixed_rel_depth=r, fixed_reproj_px=px, fixed_min_views=1, fixed_prob=p)
-            if q.mode + str(sorted(label(q).items())) not in seen:
+            if tuple(label(q).items()) not in seen:
                 out.append(q)
     return out
 

@@ -47,25 +47,25 @@ def test_choose_takes_the_highest_recall_that_keeps_the_precision() -> None:
     assert fg.choose(rows, 0.96) == 2  # none reaches it: the best F-score
 
 
-def _demo_calibrated_params() -> dict[str, str]:
-    text = (ROOT / "scripts" / "demo.sh").read_text()
-    block = re.search(r"calibrated\) FUSION_PARAMS=\((.*?)\) ;;", text, re.S)
+def _demo_calibrated_params(demo: str) -> dict[str, str]:
+    block = re.search(r"calibrated\) FUSION_PARAMS=\((.*?)\) ;;", demo, re.S)
     assert block, "scripts/demo.sh has no calibrated FUSION_PARAMS"
     return dict(re.findall(r"--param (\w+)=(\S+)", block.group(1)))
 
 
 def test_the_demo_fuses_with_the_setting_its_calibration_chose() -> None:
-    params = _demo_calibrated_params()
+    demo = (ROOT / "scripts" / "demo.sh").read_text()
+    submitted = _demo_calibrated_params(demo)
+    params = dict(submitted)
     chosen = json.loads(DEMO_CALIBRATION.read_text())
     calibration, setting = chosen["calibration"], chosen["chosen"]["setting"]
     assert params.pop("smoothing") == calibration["smoothing"] == "none"
     assert params.pop("fusion") == setting.pop("mode") == "fixed"
     assert {k: float(v) for k, v in params.items()} == {k: float(v) for k, v in setting.items()}
     # The demo's scene is what the calibration was made for (and the job accepts the parameters).
-    demo = (ROOT / "scripts" / "demo.sh").read_text()
     assert f"SIZE=${{DEMO_SIZE:-{calibration['size']}}}" in demo
     assert f"NUM_DEPTH=${{DEMO_NUM_DEPTH:-{calibration['num_depth']}}}" in demo
     assert f"VIEWS=${{DEMO_VIEWS:-{calibration['views']}}}" in demo
     assert calibration["kind"] == "object" and "KIND=${DEMO_KIND:-object}" in demo
-    job = JobParams(**_demo_calibrated_params(), num_depth=calibration["num_depth"])
+    job = JobParams(**submitted, num_depth=calibration["num_depth"])
     assert job.fusion == "fixed" and job.smoothing == "none" and job.fixed_min_views == setting["fixed_min_views"]
